@@ -11,3 +11,8 @@ pub mod house;
 pub mod nav;
 pub mod scene;
 pub mod util;
+pub mod render;
+pub mod topdown;
+pub mod gen;
+pub mod episode;
+pub mod service;

@@ -1,0 +1,1 @@
+//! Episodes, goals and rewards (being written).

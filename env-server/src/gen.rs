@@ -1,0 +1,1 @@
+//! Procedural house generation (being written).

@@ -1,0 +1,1 @@
+//! The EnvService transport edge (being written).

@@ -3,7 +3,7 @@
 //! the thesis's reward, and the `EnvService` that serves batches of environments over gRPC and
 //! iceoryx2 shared memory.
 //!
-//! The simulator modules (`house`, `gen`, `scene`, `render`, `topdown`, `nav`, `episode`) know
+//! The simulator modules (`house`, `procgen`, `scene`, `render`, `topdown`, `nav`, `episode`) know
 //! nothing of the wire; `service` is the transport edge.
 
 pub mod category;
@@ -13,6 +13,6 @@ pub mod scene;
 pub mod util;
 pub mod render;
 pub mod topdown;
-pub mod gen;
+pub mod procgen;
 pub mod episode;
 pub mod service;

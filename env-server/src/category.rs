@@ -92,10 +92,7 @@ pub struct UnitBox {
 
 macro_rules! ub {
     ($min:expr, $max:expr) => {
-        UnitBox {
-            min: $min,
-            max: $max,
-        }
+        UnitBox { min: $min, max: $max }
     };
 }
 
@@ -109,8 +106,7 @@ impl Category {
 
     /// The category of an object class id, if it is one.
     pub fn from_class_id(id: ClassId) -> Option<Category> {
-        id.checked_sub(FIRST_OBJECT_CLASS)
-            .and_then(|i| Category::ALL.get(usize::from(i)).copied())
+        id.checked_sub(FIRST_OBJECT_CLASS).and_then(|i| Category::ALL.get(usize::from(i)).copied())
     }
 
     /// Parses a snake_case category name.
@@ -130,10 +126,7 @@ impl Category {
                 ub!([0.88, 0.25, 0.5], [1.0, 1.0, 0.72]),
             ],
             // thin screen on a small foot
-            Television | Monitor => &[
-                ub!([0.4, 0.2, 0.0], [0.6, 0.8, 0.12]),
-                ub!([0.0, 0.35, 0.12], [1.0, 0.65, 1.0]),
-            ],
+            Television | Monitor => &[ub!([0.4, 0.2, 0.0], [0.6, 0.8, 0.12]), ub!([0.0, 0.35, 0.12], [1.0, 0.65, 1.0])],
             // top and four legs
             CoffeeTable | DiningTable | Desk | SideTable => &[
                 ub!([0.0, 0.0, 0.88], [1.0, 1.0, 1.0]),
@@ -165,15 +158,9 @@ impl Category {
                 ub!([0.0, 0.0, 0.95], [1.0, 1.0, 1.0]),
             ],
             // bowl, tank along the rear
-            Toilet => &[
-                ub!([0.2, 0.3, 0.0], [0.8, 1.0, 0.5]),
-                ub!([0.0, 0.0, 0.0], [1.0, 0.3, 1.0]),
-            ],
+            Toilet => &[ub!([0.2, 0.3, 0.0], [0.8, 1.0, 0.5]), ub!([0.0, 0.0, 0.0], [1.0, 0.3, 1.0])],
             // basin on a pedestal
-            Sink => &[
-                ub!([0.35, 0.2, 0.0], [0.65, 0.6, 0.75]),
-                ub!([0.0, 0.0, 0.75], [1.0, 1.0, 1.0]),
-            ],
+            Sink => &[ub!([0.35, 0.2, 0.0], [0.65, 0.6, 0.75]), ub!([0.0, 0.0, 0.75], [1.0, 1.0, 1.0])],
             // tub walls around an open basin
             Bathtub => &[
                 ub!([0.0, 0.0, 0.0], [1.0, 1.0, 0.2]),
@@ -196,10 +183,7 @@ impl Category {
                 ub!([0.0, 0.0, 0.62], [1.0, 0.55, 1.0]),
             ],
             // pot and foliage
-            PottedPlant => &[
-                ub!([0.25, 0.25, 0.0], [0.75, 0.75, 0.3]),
-                ub!([0.0, 0.0, 0.3], [1.0, 1.0, 1.0]),
-            ],
+            PottedPlant => &[ub!([0.25, 0.25, 0.0], [0.75, 0.75, 0.3]), ub!([0.0, 0.0, 0.3], [1.0, 1.0, 1.0])],
             // base, pole, shade
             FloorLamp | CoatRack => &[
                 ub!([0.2, 0.2, 0.0], [0.8, 0.8, 0.04]),
@@ -228,8 +212,9 @@ impl Category {
                 ub!([0.05, 0.55, 0.0], [0.1, 1.0, 0.55]),
                 ub!([0.9, 0.55, 0.0], [0.95, 1.0, 0.55]),
             ],
-            TvStand | Nightstand | Wardrobe | Dresser | Refrigerator | Stove | WashingMachine
-            | Rug | Microwave => WHOLE,
+            TvStand | Nightstand | Wardrobe | Dresser | Refrigerator | Stove | WashingMachine | Rug | Microwave => {
+                WHOLE
+            }
         }
     }
 }
@@ -289,10 +274,7 @@ mod tests {
             assert_eq!(Category::from_name(c.name()), Some(c));
             for p in c.parts() {
                 for k in 0..3 {
-                    assert!(
-                        0.0 <= p.min[k] && p.min[k] < p.max[k] && p.max[k] <= 1.0,
-                        "{c:?}"
-                    );
+                    assert!(0.0 <= p.min[k] && p.min[k] < p.max[k] && p.max[k] <= 1.0, "{c:?}");
                 }
             }
         }

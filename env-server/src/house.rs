@@ -169,11 +169,7 @@ pub struct Object {
 impl Object {
     /// The footprint extents along world x and y after rotation.
     pub fn footprint(&self) -> [f32; 2] {
-        if self.rotation % 2 == 0 {
-            [self.size[0], self.size[1]]
-        } else {
-            [self.size[1], self.size[0]]
-        }
+        if self.rotation % 2 == 0 { [self.size[0], self.size[1]] } else { [self.size[1], self.size[0]] }
     }
 
     /// The world-space axis-aligned boxes of the object's parts.
@@ -195,10 +191,7 @@ impl Object {
                     2 => (w - lx1, w - lx0, d - ly1, d - ly0),
                     _ => (ly0, ly1, w - lx1, w - lx0),
                 };
-                (
-                    [ox + x0, oy + y0, self.elevation + p.min[2] * h],
-                    [ox + x1, oy + y1, self.elevation + p.max[2] * h],
-                )
+                ([ox + x0, oy + y0, self.elevation + p.min[2] * h], [ox + x1, oy + y1, self.elevation + p.max[2] * h])
             })
             .collect()
     }
@@ -267,21 +260,15 @@ impl House {
 
     /// Loads and validates a house file.
     pub fn load(path: &Path) -> Result<House, HouseError> {
-        let text = std::fs::read_to_string(path).map_err(|source| HouseError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| HouseError::Io { path: path.display().to_string(), source })?;
         House::from_json(&text)
     }
 
     /// Writes the house to `path` atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<(), HouseError> {
-        crate::util::write_atomic(path, self.to_json().as_bytes()).map_err(|source| {
-            HouseError::Io {
-                path: path.display().to_string(),
-                source,
-            }
-        })
+        crate::util::write_atomic(path, self.to_json().as_bytes())
+            .map_err(|source| HouseError::Io { path: path.display().to_string(), source })
     }
 
     /// Checks that the geometry is possible: finite numbers, a footprint of sane size, rooms inside
@@ -299,16 +286,10 @@ impl House {
             return bad("width, depth and wall_height must be finite numbers".into());
         }
         if !(1.0..=100.0).contains(&self.width) || !(1.0..=100.0).contains(&self.depth) {
-            return bad(format!(
-                "footprint {} x {} m is outside 1..100 m a side",
-                self.width, self.depth
-            ));
+            return bad(format!("footprint {} x {} m is outside 1..100 m a side", self.width, self.depth));
         }
         if !(1.5..=10.0).contains(&self.wall_height) {
-            return bad(format!(
-                "wall_height {} m is outside 1.5..10 m",
-                self.wall_height
-            ));
+            return bad(format!("wall_height {} m is outside 1.5..10 m", self.wall_height));
         }
         if self.rooms.is_empty() {
             return bad("a house needs at least one room".into());
@@ -316,35 +297,16 @@ impl House {
         let eps = 1e-3;
         for (i, r) in self.rooms.iter().enumerate() {
             if r.id as usize != i {
-                return bad(format!(
-                    "room {i} has id {} (ids must equal their index)",
-                    r.id
-                ));
+                return bad(format!("room {i} has id {} (ids must equal their index)", r.id));
             }
-            if !finite(&[
-                r.min[0],
-                r.min[1],
-                r.max[0],
-                r.max[1],
-                r.floor.scale,
-                r.wall.scale,
-            ]) {
-                return bad(format!(
-                    "room {i} has a non-finite coordinate or pattern scale"
-                ));
+            if !finite(&[r.min[0], r.min[1], r.max[0], r.max[1], r.floor.scale, r.wall.scale]) {
+                return bad(format!("room {i} has a non-finite coordinate or pattern scale"));
             }
             if r.max[0] - r.min[0] < 0.6 || r.max[1] - r.min[1] < 0.6 {
                 return bad(format!("room {i} is smaller than 0.6 m on a side"));
             }
-            if r.min[0] < -eps
-                || r.min[1] < -eps
-                || r.max[0] > self.width + eps
-                || r.max[1] > self.depth + eps
-            {
-                return bad(format!(
-                    "room {i} lies outside the {} x {} m footprint",
-                    self.width, self.depth
-                ));
+            if r.min[0] < -eps || r.min[1] < -eps || r.max[0] > self.width + eps || r.max[1] > self.depth + eps {
+                return bad(format!("room {i} lies outside the {} x {} m footprint", self.width, self.depth));
             }
             if r.floor.scale <= 0.0 || r.wall.scale <= 0.0 {
                 return bad(format!("room {i} has a non-positive pattern scale"));
@@ -365,10 +327,7 @@ impl House {
                 return bad(format!("wall {i} is not axis-aligned"));
             }
             if !(0.02..=1.0).contains(&w.thickness) {
-                return bad(format!(
-                    "wall {i} has thickness {} m (0.02..1 m allowed)",
-                    w.thickness
-                ));
+                return bad(format!("wall {i} has thickness {} m (0.02..1 m allowed)", w.thickness));
             }
         }
         let nrooms = self.rooms.len() as u32;
@@ -383,10 +342,7 @@ impl House {
                 ));
             }
             if d.rooms[0] >= nrooms || d.rooms[1] >= nrooms || d.rooms[0] == d.rooms[1] {
-                return bad(format!(
-                    "door {i} names rooms {:?}, which are not two distinct rooms",
-                    d.rooms
-                ));
+                return bad(format!("door {i} names rooms {:?}, which are not two distinct rooms", d.rooms));
             }
             if !self.walls.iter().any(|w| wall_contains(w, d.center, eps)) {
                 return bad(format!("door {i} at {:?} is not on any wall", d.center));
@@ -394,23 +350,10 @@ impl House {
         }
         for (i, o) in self.objects.iter().enumerate() {
             if o.id as usize != i {
-                return bad(format!(
-                    "object {i} has id {} (ids must equal their index)",
-                    o.id
-                ));
+                return bad(format!("object {i} has id {} (ids must equal their index)", o.id));
             }
-            if !finite(&[
-                o.position[0],
-                o.position[1],
-                o.elevation,
-                o.size[0],
-                o.size[1],
-                o.size[2],
-            ]) {
-                return bad(format!(
-                    "object {i} ({}) has a non-finite coordinate",
-                    o.category.name()
-                ));
+            if !finite(&[o.position[0], o.position[1], o.elevation, o.size[0], o.size[1], o.size[2]]) {
+                return bad(format!("object {i} ({}) has a non-finite coordinate", o.category.name()));
             }
             if o.size.iter().any(|&s| s <= 0.0 || s > 10.0) {
                 return bad(format!(
@@ -420,22 +363,13 @@ impl House {
                 ));
             }
             if o.rotation > 3 {
-                return bad(format!(
-                    "object {i} has rotation {} (quarter turns 0..3)",
-                    o.rotation
-                ));
+                return bad(format!("object {i} has rotation {} (quarter turns 0..3)", o.rotation));
             }
             if o.elevation < 0.0 || o.elevation + o.size[2] > self.wall_height + eps {
-                return bad(format!(
-                    "object {i} ({}) does not fit between floor and ceiling",
-                    o.category.name()
-                ));
+                return bad(format!("object {i} ({}) does not fit between floor and ceiling", o.category.name()));
             }
             let Some(room) = self.rooms.get(o.room as usize) else {
-                return bad(format!(
-                    "object {i} names room {}, which does not exist",
-                    o.room
-                ));
+                return bad(format!("object {i} names room {}, which does not exist", o.room));
             };
             let [fx, fy] = o.footprint();
             let tol = 0.05;
@@ -444,11 +378,7 @@ impl House {
                 || o.position[1] - fy / 2.0 < room.min[1] - tol
                 || o.position[1] + fy / 2.0 > room.max[1] + tol
             {
-                return bad(format!(
-                    "object {i} ({}) is not inside its room {}",
-                    o.category.name(),
-                    o.room
-                ));
+                return bad(format!("object {i} ({}) is not inside its room {}", o.category.name(), o.room));
             }
         }
         Ok(())
@@ -456,9 +386,7 @@ impl House {
 
     /// The room containing a floor point, if any.
     pub fn room_at(&self, p: [f32; 2]) -> Option<&Room> {
-        self.rooms
-            .iter()
-            .find(|r| p[0] >= r.min[0] && p[0] <= r.max[0] && p[1] >= r.min[1] && p[1] <= r.max[1])
+        self.rooms.iter().find(|r| p[0] >= r.min[0] && p[0] <= r.max[0] && p[1] >= r.min[1] && p[1] <= r.max[1])
     }
 
     /// Categories with exactly one instance in the house: the possible search targets.
@@ -467,11 +395,7 @@ impl House {
         for o in &self.objects {
             *counts.entry(o.category).or_insert(0u32) += 1;
         }
-        counts
-            .into_iter()
-            .filter(|&(_, n)| n == 1)
-            .map(|(c, _)| c)
-            .collect()
+        counts.into_iter().filter(|&(_, n)| n == 1).map(|(c, _)| c).collect()
     }
 }
 

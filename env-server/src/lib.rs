@@ -7,12 +7,12 @@
 //! nothing of the wire; `service` is the transport edge.
 
 pub mod category;
+pub mod episode;
 pub mod house;
 pub mod nav;
-pub mod scene;
-pub mod util;
-pub mod render;
-pub mod topdown;
 pub mod procgen;
-pub mod episode;
+pub mod render;
+pub mod scene;
 pub mod service;
+pub mod topdown;
+pub mod util;

@@ -90,24 +90,14 @@ impl State {
         let (fx, fy) = HEADING_STEP[h];
         // right of heading h is heading h - 1
         let (rx, ry) = HEADING_STEP[(h + 3) % 4];
-        let moved = |dx: i32, dy: i32| State {
-            x: self.x + dx,
-            y: self.y + dy,
-            heading: self.heading,
-        };
+        let moved = |dx: i32, dy: i32| State { x: self.x + dx, y: self.y + dy, heading: self.heading };
         match action {
             Action::MoveForward => moved(fx, fy),
             Action::MoveBackward => moved(-fx, -fy),
             Action::ShiftLeft => moved(-rx, -ry),
             Action::ShiftRight => moved(rx, ry),
-            Action::RotateLeft => State {
-                heading: ((h + 1) % 4) as u8,
-                ..*self
-            },
-            Action::RotateRight => State {
-                heading: ((h + 3) % 4) as u8,
-                ..*self
-            },
+            Action::RotateLeft => State { heading: ((h + 1) % 4) as u8, ..*self },
+            Action::RotateRight => State { heading: ((h + 3) % 4) as u8, ..*self },
         }
     }
 }

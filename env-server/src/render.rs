@@ -62,7 +62,13 @@ pub struct Frame {
 impl Frame {
     /// A black frame of the given size.
     pub fn new(width: usize, height: usize) -> Frame {
-        Frame { width, height, rgb: vec![0; width * height * 3], depth: vec![0.0; width * height], semantic: vec![0; width * height] }
+        Frame {
+            width,
+            height,
+            rgb: vec![0; width * height * 3],
+            depth: vec![0.0; width * height],
+            semantic: vec![0; width * height],
+        }
     }
 }
 

@@ -73,11 +73,7 @@ pub struct Scene {
 }
 
 fn wall_material_default() -> Material {
-    Material {
-        color: [200, 200, 195],
-        pattern: Pattern::Plain,
-        scale: 0.3,
-    }
+    Material { color: [200, 200, 195], pattern: Pattern::Plain, scale: 0.3 }
 }
 
 impl Scene {
@@ -102,11 +98,8 @@ impl Scene {
                 .doors
                 .iter()
                 .filter(|d| {
-                    let (along, across) = if horizontal {
-                        (d.center[0], d.center[1])
-                    } else {
-                        (d.center[1], d.center[0])
-                    };
+                    let (along, across) =
+                        if horizontal { (d.center[0], d.center[1]) } else { (d.center[1], d.center[0]) };
                     (across - line).abs() <= t + 1e-3 && along >= lo && along <= hi
                 })
                 .map(|d| {
@@ -144,11 +137,7 @@ impl Scene {
                     material: plain,
                     room_faced: true,
                 });
-                let frame = Material {
-                    color: [150, 110, 70],
-                    pattern: Pattern::Plain,
-                    scale: 0.3,
-                };
+                let frame = Material { color: [150, 110, 70], pattern: Pattern::Plain, scale: 0.3 };
                 let jamb = 0.05;
                 for (j0, j1) in [(o0, o0 + jamb), (o1 - jamb, o1)] {
                     let (min, max) = mk(j0, j1, 0.0, oh, 0.02);
@@ -182,55 +171,25 @@ impl Scene {
             };
             let wall = house.walls.iter().find(|w| {
                 let horizontal = (w.a[1] - w.b[1]).abs() < 1e-3;
-                let across = if horizontal {
-                    (d.center[1] - w.a[1]).abs()
-                } else {
-                    (d.center[0] - w.a[0]).abs()
-                };
+                let across = if horizontal { (d.center[1] - w.a[1]).abs() } else { (d.center[0] - w.a[0]).abs() };
                 across <= w.thickness / 2.0 + 1e-3
             });
             let Some(wall) = wall else { continue };
             let horizontal = (wall.a[1] - wall.b[1]).abs() < 1e-3;
             let t = wall.thickness / 2.0;
-            let leaf = Material {
-                color: [185, 140, 95],
-                pattern: Pattern::Stripes,
-                scale: 0.15,
-            };
+            let leaf = Material { color: [185, 140, 95], pattern: Pattern::Stripes, scale: 0.15 };
             let (min, max) = if horizontal {
-                let side = if room.min[1] + room.max[1] > 2.0 * d.center[1] {
-                    1.0
-                } else {
-                    -1.0
-                };
+                let side = if room.min[1] + room.max[1] > 2.0 * d.center[1] { 1.0 } else { -1.0 };
                 let y0 = d.center[1] + side * (t + 0.01);
                 let y1 = y0 + side * 0.04;
                 let x0 = d.center[0] + d.width / 2.0;
-                (
-                    [x0, y0.min(y1), 0.0],
-                    [
-                        (x0 + d.width * 0.9).min(room.max[0] - 0.02),
-                        y0.max(y1),
-                        d.height - 0.05,
-                    ],
-                )
+                ([x0, y0.min(y1), 0.0], [(x0 + d.width * 0.9).min(room.max[0] - 0.02), y0.max(y1), d.height - 0.05])
             } else {
-                let side = if room.min[0] + room.max[0] > 2.0 * d.center[0] {
-                    1.0
-                } else {
-                    -1.0
-                };
+                let side = if room.min[0] + room.max[0] > 2.0 * d.center[0] { 1.0 } else { -1.0 };
                 let x0 = d.center[0] + side * (t + 0.01);
                 let x1 = x0 + side * 0.04;
                 let y0 = d.center[1] + d.width / 2.0;
-                (
-                    [x0.min(x1), y0, 0.0],
-                    [
-                        x0.max(x1),
-                        (y0 + d.width * 0.9).min(room.max[1] - 0.02),
-                        d.height - 0.05,
-                    ],
-                )
+                ([x0.min(x1), y0, 0.0], [x0.max(x1), (y0 + d.width * 0.9).min(room.max[1] - 0.02), d.height - 0.05])
             };
             if max[0] > min[0] && max[1] > min[1] {
                 boxes.push(SceneBox {
@@ -244,11 +203,7 @@ impl Scene {
             }
         }
         for o in &house.objects {
-            let material = Material {
-                color: o.color,
-                pattern: o.pattern,
-                scale: 0.12,
-            };
+            let material = Material { color: o.color, pattern: o.pattern, scale: 0.12 };
             for (min, max) in o.part_boxes() {
                 boxes.push(SceneBox {
                     min,
@@ -275,8 +230,7 @@ impl Scene {
                 for gx in x0..x1 {
                     let cx = (gx as f32 + 0.5) * ROOM_CELL;
                     let cy = (gy as f32 + 0.5) * ROOM_CELL;
-                    let inside =
-                        cx >= r.min[0] && cx <= r.max[0] && cy >= r.min[1] && cy <= r.max[1];
+                    let inside = cx >= r.min[0] && cx <= r.max[0] && cy >= r.min[1] && cy <= r.max[1];
                     let cell = &mut room_grid[gy * room_nx + gx];
                     if inside || *cell == NO_ROOM {
                         *cell = ri as u8;
@@ -314,11 +268,7 @@ impl Scene {
             boxes,
             floors: house.rooms.iter().map(|r| r.floor).collect(),
             walls: house.rooms.iter().map(|r| r.wall).collect(),
-            ceiling: Material {
-                color: [236, 234, 228],
-                pattern: Pattern::Plain,
-                scale: 0.5,
-            },
+            ceiling: Material { color: [236, 234, 228], pattern: Pattern::Plain, scale: 0.5 },
             room_grid,
             room_nx,
             room_ny,

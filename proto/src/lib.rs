@@ -7,5 +7,4 @@ pub mod v1 {
 }
 
 /// The encoded `FileDescriptorSet` of every cogmap proto, for gRPC server reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/cogmap_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/cogmap_descriptor.bin"));

@@ -1,1 +1,49 @@
-fn main() {}
+//! `cogmap`: one command line for every role of the system.
+
+mod bench;
+mod render;
+mod serve;
+
+use clap::{Parser, Subcommand};
+
+/// cogmap: train and evaluate robots that search for objects in procedurally generated houses.
+#[derive(Parser, Debug)]
+#[command(name = "cogmap", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Generate (or load) a house and write it as JSON plus PNGs of every view and map.
+    Render(render::RenderArgs),
+    /// Serve batches of environments over gRPC (and iceoryx2 shared memory with --ipc).
+    EnvServer(serve::EnvServerArgs),
+    /// Drive an env-server with random actions and print a JSON summary.
+    EnvClient(serve::EnvClientArgs),
+    /// Run a fixed benchmark workload and print its figures as JSON.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Render(args) => render::run(args),
+        Command::EnvServer(args) => runtime()?.block_on(serve::run_env_server(args)),
+        Command::EnvClient(args) => runtime()?.block_on(serve::run_env_client(args)),
+        Command::Bench(args) => bench::run(args),
+    }
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    use anyhow::Context;
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the async runtime")
+}

@@ -16,3 +16,4 @@ pub mod scene;
 pub mod service;
 pub mod topdown;
 pub mod util;
+pub mod viz;

@@ -1,0 +1,236 @@
+//! `cogmap env-server` and `cogmap env-client`: serve a pool of environments over gRPC (and
+//! iceoryx2), and drive one with random actions to check and measure it.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use cogmap_env::episode::EpisodeConfig;
+use cogmap_env::procgen::Split;
+use cogmap_env::service::client::{EnvClient, GrpcEnvClient};
+use cogmap_env::service::grpc::{ServerConfig, parse_split, serve_grpc};
+use cogmap_env::service::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Arguments of `cogmap env-server`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EnvServerArgs {
+    /// Address the gRPC EnvService listens on.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub grpc: SocketAddr,
+    /// Also serve clients on this host through iceoryx2 shared memory under this service name.
+    #[arg(long)]
+    pub ipc: Option<String>,
+    /// Most environments alive at once (more gives RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 256)]
+    pub max_envs: usize,
+    /// Most environments in one create, step or reset batch.
+    #[arg(long, default_value_t = 256)]
+    pub max_batch: usize,
+    /// Worker threads that step and render (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Seconds an environment created by unary CreateEnvs may stay idle before it is freed.
+    #[arg(long, default_value_t = 300)]
+    pub lease_secs: u64,
+    /// Largest request message accepted, in bytes (bigger ones are refused with a status).
+    #[arg(long, default_value_t = 4 << 20)]
+    pub max_request_bytes: usize,
+}
+
+/// Runs the env-server until Ctrl-C.
+pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
+    if args.threads > 0 {
+        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global() {
+            tracing::warn!("could not size the worker pool to {} threads: {e}", args.threads);
+        }
+    }
+    let config = ServerConfig {
+        pool: PoolConfig { max_envs: args.max_envs, max_batch: args.max_batch, ..PoolConfig::default() },
+        lease: Duration::from_secs(args.lease_secs),
+        max_request_bytes: args.max_request_bytes,
+        ipc_service: args.ipc.clone(),
+        ..ServerConfig::default()
+    };
+    let pool = Arc::new(EnvPool::new(config.pool.clone()));
+    let listener = tokio::net::TcpListener::bind(args.grpc)
+        .await
+        .with_context(|| format!("cannot listen on {} for gRPC", args.grpc))?;
+    let addr = listener.local_addr().context("the gRPC listener has no local address")?;
+
+    // ---- IPC CALL SITE: the iceoryx2 transport runs on its own thread over the same pool. ----
+    let ipc_stop = Arc::new(AtomicBool::new(false));
+    let (ipc_ended_tx, ipc_ended_rx) = tokio::sync::oneshot::channel::<String>();
+    let ipc_thread = match &args.ipc {
+        Some(name) => {
+            let (name, pool, stop) = (name.clone(), pool.clone(), ipc_stop.clone());
+            tracing::info!(service = %name, "env-server serving iceoryx2 shared memory");
+            let thread = std::thread::Builder::new().name("ipc-server".into()).spawn(move || {
+                let result = cogmap_env::service::ipc::serve_ipc(&name, pool, stop);
+                let _ = ipc_ended_tx.send(match &result {
+                    Ok(()) => "stopped".to_string(),
+                    Err(e) => e.to_string(),
+                });
+                result
+            });
+            Some(thread.context("cannot start the iceoryx2 server thread")?)
+        }
+        None => None,
+    };
+    // -------------------------------------------------------------------------------------------
+
+    tracing::info!(%addr, max_envs = args.max_envs, threads = rayon::current_num_threads(), "env-server listening (gRPC)");
+    let shutdown = async {
+        let ipc_ended = async {
+            match ipc_ended_rx.await {
+                Ok(why) => tracing::error!("the iceoryx2 server ended ({why}); shutting down"),
+                Err(_) => std::future::pending::<()>().await,
+            }
+        };
+        tokio::select! {
+            signal = tokio::signal::ctrl_c() => match signal {
+                Ok(()) => tracing::info!("Ctrl-C: shutting down"),
+                Err(e) => {
+                    tracing::warn!("cannot wait for Ctrl-C: {e}");
+                    std::future::pending::<()>().await;
+                }
+            },
+            () = ipc_ended => {}
+        }
+    };
+    let served = serve_grpc(listener, pool, config, shutdown).await.context("the gRPC server failed");
+    ipc_stop.store(true, Ordering::SeqCst);
+    if let Some(thread) = ipc_thread {
+        match tokio::task::spawn_blocking(move || thread.join()).await {
+            Ok(Ok(Ok(()))) => {}
+            Ok(Ok(Err(e))) => return Err(anyhow::Error::new(e).context("the iceoryx2 server failed")),
+            _ => anyhow::bail!("the iceoryx2 server thread panicked"),
+        }
+    }
+    served?;
+    tracing::info!("env-server stopped");
+    Ok(())
+}
+
+/// Arguments of `cogmap env-client`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EnvClientArgs {
+    /// The env-server's gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub addr: String,
+    /// Batches to step (each steps every environment once).
+    #[arg(long, default_value_t = 100)]
+    pub steps: u64,
+    /// Environments to create.
+    #[arg(long, default_value_t = 4)]
+    pub envs: usize,
+    /// Seeds the episodes and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Houses of this split ("train", "val", "test"); environment i plays house index + i.
+    #[arg(long, default_value = "train", conflicts_with = "house_seed")]
+    pub split: String,
+    /// First house index within the split.
+    #[arg(long, default_value_t = 0)]
+    pub index: u64,
+    /// Houses generated from seeds instead; environment i plays house seed + i.
+    #[arg(long)]
+    pub house_seed: Option<u64>,
+    /// View width in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub width: usize,
+    /// View height in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub height: usize,
+}
+
+/// What `cogmap env-client` measured; printed as one JSON line.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EnvClientSummary {
+    /// Environments driven.
+    pub envs: usize,
+    /// Environment steps taken (batches x environments).
+    pub steps: u64,
+    /// Episodes that ended.
+    pub episodes: u64,
+    /// Episodes that ended at a goal.
+    pub successes: u64,
+    /// Reward per step.
+    pub mean_reward: f64,
+    /// Steps whose move was blocked.
+    pub collisions: u64,
+    /// Environment steps per second, round trips included.
+    pub steps_per_sec: f64,
+    /// Views received (4 per step).
+    pub frames: u64,
+    /// Wall-clock seconds of the stepping loop.
+    pub elapsed: f64,
+}
+
+/// Drives random actions through any `EnvClient` and summarises what happened.
+pub async fn drive_random<C: EnvClient>(
+    client: &mut C,
+    houses: Vec<HouseSource>,
+    spec: ObsSpec,
+    steps: u64,
+    seed: u64,
+) -> anyhow::Result<EnvClientSummary> {
+    let envs = houses.len();
+    let first = client.create(houses, spec, EpisodeConfig::default(), seed).await.context("creating environments")?;
+    let ids: Vec<u64> = first.iter().map(|o| o.env_id).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut episodes, mut successes, mut collisions, mut reward) = (0u64, 0u64, 0u64, 0f64);
+    let mut actions = vec![0u32; envs];
+    let start = Instant::now();
+    for _ in 0..steps {
+        for a in actions.iter_mut() {
+            *a = rng.random_range(0..6);
+        }
+        for obs in client.step(&ids, &actions).await.context("stepping")? {
+            episodes += u64::from(obs.done);
+            successes += u64::from(obs.success);
+            collisions += u64::from(obs.collision);
+            reward += f64::from(obs.reward);
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    client.close(&ids).await.context("closing environments")?;
+    let total = steps * envs as u64;
+    Ok(EnvClientSummary {
+        envs,
+        steps: total,
+        episodes,
+        successes,
+        mean_reward: if total > 0 { reward / total as f64 } else { 0.0 },
+        collisions,
+        steps_per_sec: if elapsed > 0.0 { total as f64 / elapsed } else { 0.0 },
+        frames: total * 4,
+        elapsed,
+    })
+}
+
+/// The houses `cogmap env-client` plays.
+fn client_houses(args: &EnvClientArgs) -> anyhow::Result<Vec<HouseSource>> {
+    let n = args.envs as u64;
+    Ok(match args.house_seed {
+        Some(s) => (0..n).map(|i| HouseSource::Seed(s.wrapping_add(i))).collect(),
+        None => {
+            let split: Split = parse_split(&args.split).map_err(|e| anyhow::anyhow!("--split: {e}"))?;
+            (0..n).map(|i| HouseSource::Split { split, index: args.index + i }).collect()
+        }
+    })
+}
+
+/// Runs `cogmap env-client`: random actions against a server, one JSON summary line on stdout.
+pub async fn run_env_client(args: EnvClientArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.envs > 0, "--envs must be at least 1");
+    let houses = client_houses(&args)?;
+    let spec = ObsSpec { width: args.width, height: args.height, ..ObsSpec::default() };
+    let mut client = GrpcEnvClient::connect(&args.addr).await?;
+    let summary = drive_random(&mut client, houses, spec, args.steps, args.seed).await?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}

@@ -188,6 +188,8 @@ fn bench_grpc(pool: Arc<EnvPool>, houses: &[HouseSource], spec: &ObsSpec, batche
         let rate = (batches * ids.len()) as f64 / t.elapsed().as_secs_f64();
         pb.finish_and_clear();
         client.close(&ids).await?;
+        // the server's graceful shutdown waits for open session streams
+        drop(client);
         let _ = stop_tx.send(());
         let _ = server.await;
         Ok(rate)

@@ -34,6 +34,8 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+    // iceoryx2 warns on stderr that it runs without a config file; only its errors matter here
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     match cli.command {
         Command::Render(args) => render::run(args),

@@ -141,7 +141,6 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     save(&map.image, &args.out.join("house_topdown.png"))?;
 
     let summary = serde_json::json!({
-        "house": args.out.join("house.json"),
         "seed": house.seed,
         "rooms": house.rooms.len(),
         "objects": house.objects.len(),

@@ -1006,18 +1006,4 @@ mod tests {
             assert!(total > 0.5, "seed {seed}: return {total}");
         }
     }
-
-    #[test]
-    fn zz_timing() {
-        for seed in 0..4u64 {
-            let t = std::time::Instant::now();
-            let world = Arc::new(World::new(crate::procgen::generate(seed)).unwrap());
-            let t1 = t.elapsed();
-            let env = Env::new(world.clone(), Camera::default(), EpisodeConfig::default(), 1).unwrap();
-            let t2 = t.elapsed();
-            let n = world.targets_for(GoalKind::BestViews, &Camera::default()).len();
-            eprintln!("seed {seed}: {}x{} free {} cand {} usable {n} world {:?} env {:?} all {:?}", world.nav().nx(), world.nav().ny(), world.nav().free_count(), world.targets().len(), t1, t2, t.elapsed());
-            let _ = env;
-        }
-    }
 }

@@ -78,6 +78,7 @@ pub enum Pattern {
 
 /// A surface material: base colour, pattern and pattern scale in metres.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Material {
     /// Base colour, sRGB.
     pub color: [u8; 3],
@@ -95,6 +96,7 @@ fn default_pattern_scale() -> f32 {
 
 /// A rectangular room.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Room {
     /// Index of the room in `House::rooms`.
     pub id: u32,
@@ -113,6 +115,7 @@ pub struct Room {
 
 /// An axis-aligned wall segment from `a` to `b` (its centre line), floor to ceiling.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Wall {
     /// One end of the centre line.
     pub a: [f32; 2],
@@ -124,6 +127,7 @@ pub struct Wall {
 
 /// A doorway: an opening in a wall, with an open door leaf beside it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Door {
     /// Centre of the opening on the wall's centre line.
     pub center: [f32; 2],
@@ -142,6 +146,7 @@ fn default_door_height() -> f32 {
 
 /// An object: a category shape scaled to `size`, turned by `rotation` quarter turns.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Object {
     /// Index of the object in `House::objects`.
     pub id: u32,
@@ -169,7 +174,7 @@ pub struct Object {
 impl Object {
     /// The footprint extents along world x and y after rotation.
     pub fn footprint(&self) -> [f32; 2] {
-        if self.rotation % 2 == 0 { [self.size[0], self.size[1]] } else { [self.size[1], self.size[0]] }
+        if self.rotation.is_multiple_of(2) { [self.size[0], self.size[1]] } else { [self.size[1], self.size[0]] }
     }
 
     /// The world-space axis-aligned boxes of the object's parts.
@@ -199,6 +204,7 @@ impl Object {
 
 /// A single-floor house.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct House {
     /// Format version (`HOUSE_FORMAT_VERSION`).
     pub version: u32,
@@ -245,7 +251,8 @@ fn finite(v: &[f32]) -> bool {
 }
 
 impl House {
-    /// Parses and validates a house from JSON text.
+    /// Parses and validates a house from JSON text; unknown fields, category and room-type names
+    /// are refused with their name and position.
     pub fn from_json(text: &str) -> Result<House, HouseError> {
         let house: House = serde_json::from_str(text)?;
         house.validate()?;
@@ -324,7 +331,14 @@ impl House {
                 return bad(format!("wall {i} has a non-finite coordinate"));
             }
             if (w.a[0] - w.b[0]).abs() > eps && (w.a[1] - w.b[1]).abs() > eps {
-                return bad(format!("wall {i} is not axis-aligned"));
+                return bad(format!("wall {i} from {:?} to {:?} is not axis-aligned", w.a, w.b));
+            }
+            if (w.a[0] - w.b[0]).abs() <= eps && (w.a[1] - w.b[1]).abs() <= eps {
+                return bad(format!("wall {i} at {:?} has zero length", w.a));
+            }
+            let far = |p: [f32; 2]| p.iter().any(|v| v.abs() > 1000.0);
+            if far(w.a) || far(w.b) {
+                return bad(format!("wall {i} from {:?} to {:?} lies far outside the footprint", w.a, w.b));
             }
             if !(0.02..=1.0).contains(&w.thickness) {
                 return bad(format!("wall {i} has thickness {} m (0.02..1 m allowed)", w.thickness));
@@ -344,8 +358,16 @@ impl House {
             if d.rooms[0] >= nrooms || d.rooms[1] >= nrooms || d.rooms[0] == d.rooms[1] {
                 return bad(format!("door {i} names rooms {:?}, which are not two distinct rooms", d.rooms));
             }
-            if !self.walls.iter().any(|w| wall_contains(w, d.center, eps)) {
+            let Some(wall) = self.walls.iter().find(|w| wall_contains(w, d.center, eps)) else {
                 return bad(format!("door {i} at {:?} is not on any wall", d.center));
+            };
+            let tol = wall.thickness / 2.0 + eps;
+            let [a, b] = d.rooms.map(|r| &self.rooms[r as usize]);
+            if !on_boundary(a, d.center, tol) || !on_boundary(b, d.center, tol) {
+                return bad(format!(
+                    "door {i} at {:?} is not on the boundary between rooms {} and {}",
+                    d.center, d.rooms[0], d.rooms[1]
+                ));
             }
         }
         for (i, o) in self.objects.iter().enumerate() {
@@ -399,9 +421,205 @@ impl House {
     }
 }
 
+/// Whether a point lies on a room's outline (within `tol` across it).
+fn on_boundary(r: &Room, p: [f32; 2], tol: f32) -> bool {
+    let within = |v: f32, lo: f32, hi: f32| v >= lo - tol && v <= hi + tol;
+    let near = |v: f32, a: f32, b: f32| (v - a).abs() <= tol || (v - b).abs() <= tol;
+    (near(p[0], r.min[0], r.max[0]) && within(p[1], r.min[1], r.max[1]))
+        || (near(p[1], r.min[1], r.max[1]) && within(p[0], r.min[0], r.max[0]))
+}
+
 fn wall_contains(w: &Wall, p: [f32; 2], eps: f32) -> bool {
     let (lo_x, hi_x) = (w.a[0].min(w.b[0]), w.a[0].max(w.b[0]));
     let (lo_y, hi_y) = (w.a[1].min(w.b[1]), w.a[1].max(w.b[1]));
     let t = w.thickness / 2.0 + eps;
     p[0] >= lo_x - t && p[0] <= hi_x + t && p[1] >= lo_y - t && p[1] <= hi_y + t
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::procgen::generate;
+    use serde_json::{Value, json};
+
+    /// A generated house with several rooms, doors and objects, as a JSON value to break.
+    fn sample() -> (House, Value) {
+        let h = generate(0);
+        assert!(h.rooms.len() >= 3 && !h.doors.is_empty() && !h.objects.is_empty());
+        let v = serde_json::to_value(&h).unwrap();
+        (h, v)
+    }
+
+    fn refusal(v: &Value) -> String {
+        refusal_text(&v.to_string())
+    }
+
+    fn refusal_text(text: &str) -> String {
+        match House::from_json(text) {
+            Ok(_) => panic!("accepted an invalid house"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    fn assert_mentions(msg: &str, parts: &[&str]) {
+        for p in parts {
+            assert!(msg.contains(p), "{msg:?} does not mention {p:?}");
+        }
+    }
+
+    #[test]
+    fn json_round_trip_of_generated_houses_is_exact() {
+        for seed in [0, 5, 77, 1234] {
+            let h = generate(seed);
+            let text = h.to_json();
+            let back = House::from_json(&text).unwrap();
+            assert_eq!(back, h);
+            assert_eq!(back.to_json(), text);
+        }
+    }
+
+    #[test]
+    fn save_and_load_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("house.json");
+        let h = generate(9);
+        h.save(&path).unwrap();
+        assert_eq!(House::load(&path).unwrap(), h);
+        let missing = dir.path().join("missing.json");
+        assert_mentions(&House::load(&missing).unwrap_err().to_string(), &["missing.json"]);
+    }
+
+    #[test]
+    fn malformed_json_is_refused_with_its_position() {
+        let (h, _) = sample();
+        let text = h.to_json();
+        let cut = &text[..text.len() / 2];
+        assert_mentions(&refusal_text(cut), &["invalid house JSON", "line"]);
+        assert_mentions(&refusal_text("not json"), &["invalid house JSON", "line 1"]);
+    }
+
+    #[test]
+    fn unknown_names_and_fields_are_named() {
+        let (_, v) = sample();
+        let mut bad = v.clone();
+        bad["objects"][0]["category"] = json!("spaceship");
+        assert_mentions(&refusal(&bad), &["unknown variant `spaceship`", "sofa"]);
+        let mut bad = v.clone();
+        bad["rooms"][0]["type"] = json!("ballroom");
+        assert_mentions(&refusal(&bad), &["unknown variant `ballroom`", "living_room"]);
+        let mut bad = v.clone();
+        bad["objects"][0]["colour"] = json!([1, 2, 3]);
+        assert_mentions(&refusal(&bad), &["unknown field `colour`"]);
+        let mut bad = v;
+        bad.as_object_mut().unwrap().remove("rooms");
+        assert_mentions(&refusal(&bad), &["missing field `rooms`"]);
+    }
+
+    #[test]
+    fn wrong_version_is_refused() {
+        let (_, mut v) = sample();
+        v["version"] = json!(7);
+        assert_mentions(&refusal(&v), &["unsupported format version 7"]);
+    }
+
+    #[test]
+    fn overlapping_rooms_are_refused() {
+        let (h, mut v) = sample();
+        v["rooms"][1]["min"] = json!(h.rooms[0].min);
+        v["rooms"][1]["max"] = json!(h.rooms[0].max);
+        assert_mentions(&refusal(&v), &["rooms 0 and 1 overlap"]);
+    }
+
+    #[test]
+    fn object_outside_its_room_is_refused() {
+        let (h, mut v) = sample();
+        let o = &h.objects[0];
+        let other = h.rooms.iter().find(|r| r.id != o.room).unwrap();
+        v["objects"][0]["room"] = json!(other.id);
+        assert_mentions(&refusal(&v), &["object 0", "is not inside its room"]);
+        let (_, mut v) = sample();
+        v["objects"][0]["room"] = json!(99);
+        assert_mentions(&refusal(&v), &["object 0 names room 99"]);
+    }
+
+    #[test]
+    fn misplaced_doors_are_refused() {
+        let (h, v) = sample();
+        let r = &h.rooms[0];
+        let middle = [(r.min[0] + r.max[0]) / 2.0, (r.min[1] + r.max[1]) / 2.0];
+        let mut bad = v.clone();
+        bad["doors"][0]["center"] = json!(middle);
+        assert_mentions(&refusal(&bad), &["door 0", "is not on any wall"]);
+        // a door on a real wall, but naming two rooms it does not lie between
+        let d = &h.doors[0];
+        let stranger = h
+            .rooms
+            .iter()
+            .find(|r| !d.rooms.contains(&r.id) && !on_boundary(r, d.center, 0.1))
+            .expect("a room away from door 0");
+        let mut bad = v.clone();
+        bad["doors"][0]["rooms"] = json!([d.rooms[0], stranger.id]);
+        assert_mentions(&refusal(&bad), &["door 0", "not on the boundary between rooms"]);
+        let mut bad = v.clone();
+        bad["doors"][0]["rooms"] = json!([0, 99]);
+        assert_mentions(&refusal(&bad), &["door 0 names rooms [0, 99]"]);
+        let mut bad = v;
+        bad["doors"][0]["width"] = json!(0.1);
+        assert_mentions(&refusal(&bad), &["door 0 has width 0.1"]);
+    }
+
+    #[test]
+    fn huge_and_out_of_range_numbers_are_refused() {
+        let (_, v) = sample();
+        // beyond f32: parses as infinity
+        let mut bad = v.clone();
+        bad["width"] = json!(1e39);
+        assert_mentions(&refusal(&bad), &["must be finite"]);
+        let mut bad = v.clone();
+        bad["objects"][0]["position"][0] = json!(1e39);
+        assert_mentions(&refusal(&bad), &["object 0", "non-finite"]);
+        // beyond f64: the JSON parser itself refuses
+        let mut bad = v.clone();
+        bad["depth"] = json!(12345.5);
+        let text = bad.to_string().replace("12345.5", "1e999");
+        assert_mentions(&refusal_text(&text), &["invalid house JSON", "number out of range"]);
+        let mut bad = v;
+        bad["width"] = json!(500.0);
+        assert_mentions(&refusal(&bad), &["footprint 500 x"]);
+    }
+
+    #[test]
+    fn negative_sizes_and_bad_rotations_are_refused() {
+        let (_, v) = sample();
+        let mut bad = v.clone();
+        bad["objects"][0]["size"][1] = json!(-0.5);
+        assert_mentions(&refusal(&bad), &["object 0", "has size", "-0.5"]);
+        let mut bad = v.clone();
+        bad["objects"][0]["rotation"] = json!(7);
+        assert_mentions(&refusal(&bad), &["object 0 has rotation 7"]);
+        let mut bad = v.clone();
+        bad["objects"][0]["rotation"] = json!(-1);
+        assert_mentions(&refusal(&bad), &["invalid house JSON", "-1"]);
+        let mut bad = v.clone();
+        bad["walls"][0]["thickness"] = json!(-0.1);
+        assert_mentions(&refusal(&bad), &["wall 0 has thickness -0.1"]);
+        let mut bad = v;
+        bad["walls"][0]["b"] = bad["walls"][0]["a"].clone();
+        assert_mentions(&refusal(&bad), &["wall 0", "zero length"]);
+    }
+
+    #[test]
+    fn unique_categories_are_those_with_one_instance() {
+        let h = generate(4);
+        let u = h.unique_categories();
+        assert!(!u.is_empty());
+        for c in &u {
+            assert_eq!(h.objects.iter().filter(|o| o.category == *c).count(), 1);
+        }
+        for o in &h.objects {
+            let n = h.objects.iter().filter(|p| p.category == o.category).count();
+            assert_eq!(u.contains(&o.category), n == 1);
+        }
+    }
 }

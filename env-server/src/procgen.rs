@@ -170,6 +170,12 @@ impl GenConfig {
                 self.min_side, self.max_side
             ));
         }
+        if (self.min_side / UNIT - 1e-3).ceil() > (self.max_side / UNIT + 1e-3).floor() {
+            return bad(format!(
+                "footprint sides {}..{} m contain no multiple of the {UNIT} m layout grid",
+                self.min_side, self.max_side
+            ));
+        }
         if !(0.04..=0.16).contains(&self.wall_thickness) {
             return bad(format!("wall_thickness {} m is outside 0.04..0.16 m", self.wall_thickness));
         }
@@ -521,15 +527,13 @@ fn shared_edges(rects: &[Rect]) -> Vec<Shared> {
             let (p, q) = (rects[a], rects[b]);
             for (horizontal, line) in [(false, p.x1), (false, p.x0), (true, p.y1), (true, p.y0)] {
                 let touches = if horizontal { q.y0 == line || q.y1 == line } else { q.x0 == line || q.x1 == line };
-                let same_side = if horizontal {
-                    (p.y0 == line) == (q.y0 == line)
-                } else {
-                    (p.x0 == line) == (q.x0 == line)
-                };
+                let same_side =
+                    if horizontal { (p.y0 == line) == (q.y0 == line) } else { (p.x0 == line) == (q.x0 == line) };
                 if !touches || same_side {
                     continue;
                 }
-                let (s0, s1) = if horizontal { (p.x0.max(q.x0), p.x1.min(q.x1)) } else { (p.y0.max(q.y0), p.y1.min(q.y1)) };
+                let (s0, s1) =
+                    if horizontal { (p.x0.max(q.x0), p.x1.min(q.x1)) } else { (p.y0.max(q.y0), p.y1.min(q.y1)) };
                 if s1 > s0 {
                     out.push(Shared { a, b, horizontal, line, s0, s1 });
                 }
@@ -773,15 +777,27 @@ fn floor_material(t: RoomType, rng: &mut ChaCha8Rng) -> Material {
     match weighted(rng, &kind) {
         0 => {
             let c = pick(rng, &WOOD);
-            Material { color: jitter_color(rng, c, 0.08, 10.0), pattern: Pattern::Planks, scale: mm(uni(rng, 0.15, 0.25)) }
+            Material {
+                color: jitter_color(rng, c, 0.08, 10.0),
+                pattern: Pattern::Planks,
+                scale: mm(uni(rng, 0.15, 0.25)),
+            }
         }
         1 => {
             let c = pick(rng, &TILE);
-            Material { color: jitter_color(rng, c, 0.08, 10.0), pattern: Pattern::Checker, scale: mm(uni(rng, 0.3, 0.6)) }
+            Material {
+                color: jitter_color(rng, c, 0.08, 10.0),
+                pattern: Pattern::Checker,
+                scale: mm(uni(rng, 0.3, 0.6)),
+            }
         }
         _ => {
             let c = pick(rng, &CARPET);
-            Material { color: jitter_color(rng, c, 0.1, 12.0), pattern: Pattern::Noise, scale: mm(uni(rng, 0.05, 0.15)) }
+            Material {
+                color: jitter_color(rng, c, 0.1, 12.0),
+                pattern: Pattern::Noise,
+                scale: mm(uni(rng, 0.05, 0.15)),
+            }
         }
     }
 }
@@ -829,11 +845,8 @@ fn try_floor_plan(config: &GenConfig, types: &[RoomType], seed: u64, rng: &mut C
     let w = ((wm / UNIT).round() as i32).clamp(lo, hi);
     let d = ((dm / UNIT).round() as i32).clamp(lo, hi);
     let spec = Spec { areas: &areas, mins: &mins };
-    let rects = if has_hall {
-        hall_layout(types, &spec, hall_w, w, d, rng)?
-    } else {
-        tree_layout(types, &spec, w, d, rng)?
-    };
+    let rects =
+        if has_hall { hall_layout(types, &spec, hall_w, w, d, rng)? } else { tree_layout(types, &spec, w, d, rng)? };
     for (r, &t) in rects.iter().zip(types) {
         let (a, b) = (r.w().min(r.h()), r.w().max(r.h()));
         if a < min_side_units(t) || (t != RoomType::Hallway && b as f32 > 3.0 * a as f32) {
@@ -1072,14 +1085,14 @@ fn rotate(l: [f32; 2], frame: u8) -> [f32; 2] {
 }
 
 fn footprint_rect(pos: [f32; 2], size: [f32; 3], rot: u8) -> [f32; 4] {
-    let (fx, fy) = if rot % 2 == 0 { (size[0], size[1]) } else { (size[1], size[0]) };
+    let (fx, fy) = if rot.is_multiple_of(2) { (size[0], size[1]) } else { (size[1], size[0]) };
     [pos[0] - fx / 2.0, pos[1] - fy / 2.0, pos[0] + fx / 2.0, pos[1] + fy / 2.0]
 }
 
 /// The along-wall span (lo, hi) and the depth across the room of a room interior's side
 /// (0 south, 1 east, 2 north, 3 west: an object backed against side `s` has rotation `s`).
 fn wall_span(inr: [f32; 4], s: u8) -> (f32, f32, f32) {
-    if s % 2 == 0 { (inr[0], inr[2], inr[3] - inr[1]) } else { (inr[1], inr[3], inr[2] - inr[0]) }
+    if s.is_multiple_of(2) { (inr[0], inr[2], inr[3] - inr[1]) } else { (inr[1], inr[3], inr[2] - inr[0]) }
 }
 
 fn wall_origin(inr: [f32; 4], s: u8, a: f32, gap: f32) -> [f32; 2] {
@@ -1094,7 +1107,7 @@ fn wall_origin(inr: [f32; 4], s: u8, a: f32, gap: f32) -> [f32; 2] {
 /// The extent of a group's required items along frame axis `axis` (0 = x, 1 = y).
 fn extent(items: &[Item], axis: usize) -> (f32, f32) {
     items.iter().filter(|it| !it.optional).fold((f32::INFINITY, f32::NEG_INFINITY), |acc, it| {
-        let along_x = (it.rot % 2 == 0) == (axis == 0);
+        let along_x = it.rot.is_multiple_of(2) == (axis == 0);
         let h = if along_x { it.size[0] } else { it.size[1] } / 2.0;
         (acc.0.min(it.at[axis] - h), acc.1.max(it.at[axis] + h))
     })
@@ -1325,8 +1338,7 @@ impl Furnisher {
                     continue;
                 };
                 let (xmin, xmax) = extent(&items, 0);
-                let (amin, amax) =
-                    if s < 2 { (lo + g - xmin, hi - g - xmax) } else { (lo + g + xmax, hi - g + xmin) };
+                let (amin, amax) = if s < 2 { (lo + g - xmin, hi - g - xmax) } else { (lo + g + xmax, hi - g + xmin) };
                 if amax.is_nan() || amin.is_nan() || amax < amin - 1e-4 {
                     continue;
                 }
@@ -1382,7 +1394,8 @@ impl Furnisher {
                 for i in 0..=steps(ox0, ox1).min(40) {
                     for j in 0..=steps(oy0, oy1).min(40) {
                         let o = [ox0 + i as f32 * UNIT, oy0 + j as f32 * UNIT];
-                        let d = (o[0] - centre[0]).hypot(o[1] - centre[1]) + uni(&mut self.rng, 0.0, 0.3);
+                        let (dx, dy) = (o[0] - centre[0], o[1] - centre[1]);
+                        let d = (dx * dx + dy * dy).sqrt() + uni(&mut self.rng, 0.0, 0.3);
                         cands.push((d, o));
                     }
                 }
@@ -1523,7 +1536,8 @@ impl Furnisher {
     fn dining(&mut self, r: usize) {
         use Category::*;
         self.place_free(r, &mut dining_group);
-        for (cat, p, corner) in [(PottedPlant, 0.5, true), (SideTable, 0.3, false), (Bookshelf, 0.2, false), (FloorLamp, 0.3, true)]
+        for (cat, p, corner) in
+            [(PottedPlant, 0.5, true), (SideTable, 0.3, false), (Bookshelf, 0.2, false), (FloorLamp, 0.3, true)]
         {
             if self.chance(p) {
                 self.single(r, cat, corner);
@@ -1669,11 +1683,21 @@ fn living_group(rng: &mut ChaCha8Rng, along: f32, across: f32) -> Option<Vec<Ite
     let ends = if rng.random::<bool>() { [1.0, -1.0] } else { [-1.0, 1.0] };
     if chance(rng, 0.5) {
         let st = size_of(rng, SideTable);
-        items.push(Item::opt(SideTable, st, [ends[0] * (sofa[0] + st[0]) / 2.0 + ends[0] * 0.05, sofa_front + sofa[1] - st[1] / 2.0], 2));
+        items.push(Item::opt(
+            SideTable,
+            st,
+            [ends[0] * (sofa[0] + st[0]) / 2.0 + ends[0] * 0.05, sofa_front + sofa[1] - st[1] / 2.0],
+            2,
+        ));
     }
     if chance(rng, 0.4) {
         let fl = size_of(rng, FloorLamp);
-        items.push(Item::opt(FloorLamp, fl, [ends[1] * ((sofa[0] + fl[0]) / 2.0 + 0.05), sofa_front + sofa[1] - fl[1] / 2.0], 2));
+        items.push(Item::opt(
+            FloorLamp,
+            fl,
+            [ends[1] * ((sofa[0] + fl[0]) / 2.0 + 0.05), sofa_front + sofa[1] - fl[1] / 2.0],
+            2,
+        ));
     }
     if chance(rng, 0.6) {
         let size = [mm(uni(rng, 1.6, 2.6).min(along - 0.3)), mm(uni(rng, 1.2, 2.2).min(view + 0.3)), 0.01];
@@ -1717,8 +1741,8 @@ fn kitchen_run(rng: &mut ChaCha8Rng, along: f32, cabinet_height: f32) -> Option<
     if rest < 0.4 {
         return None;
     }
-    let (l1, l2) = if rest >= 1.0 {
-        let l1 = mm(rest * uni(rng, 0.3, 0.7));
+    let (l1, l2) = if rest >= 0.8 {
+        let l1 = mm((rest * uni(rng, 0.3, 0.7)).clamp(0.4, rest - 0.4));
         (l1, mm(rest - l1))
     } else {
         (mm(rest), 0.0)
@@ -1775,7 +1799,11 @@ fn dining_group(rng: &mut ChaCha8Rng, len: f32, width: f32) -> Option<Vec<Item>>
         for k in 0..per_side {
             let x = -table[0] / 2.0 + spacing * (k as f32 + 0.5);
             let at = [x, sy * (table[1] / 2.0 + gap + chair[1] / 2.0)];
-            items.push(if k == per_side / 2 { Item::req(DiningChair, chair, at, rot) } else { Item::opt(DiningChair, chair, at, rot) });
+            items.push(if k == per_side / 2 {
+                Item::req(DiningChair, chair, at, rot)
+            } else {
+                Item::opt(DiningChair, chair, at, rot)
+            });
         }
     }
     for (sx, rot) in [(-1.0, 3u8), (1.0, 1u8)] {
@@ -1804,7 +1832,12 @@ fn bed_group(rng: &mut ChaCha8Rng, _along: f32, across: f32) -> Option<Vec<Item>
     let ns = size_of(rng, Nightstand);
     for sx in [-1.0, 1.0] {
         if chance(rng, 0.85) {
-            items.push(Item::opt(Nightstand, ns, [sx * ((bed[0] + ns[0]) / 2.0 + uni(rng, 0.02, 0.06)), ns[1] / 2.0], 0));
+            items.push(Item::opt(
+                Nightstand,
+                ns,
+                [sx * ((bed[0] + ns[0]) / 2.0 + uni(rng, 0.02, 0.06)), ns[1] / 2.0],
+                0,
+            ));
         }
     }
     if chance(rng, 0.35) {
@@ -1832,106 +1865,470 @@ fn desk_group(rng: &mut ChaCha8Rng, monitor: bool) -> Vec<Item> {
 }
 
 #[cfg(test)]
-mod probe {
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
     use super::*;
-    #[test]
-    #[ignore]
-    fn probe_stats() {
-        let t0 = std::time::Instant::now();
-        let mut cats = BTreeMap::new();
-        let mut kinds = BTreeMap::new();
-        let mut nrooms = BTreeMap::new();
-        let mut nobj = 0;
-        let mut bad = 0;
-        let mut max_ms = 0.0f64;
-        for seed in 0..200u64 {
-            let t = std::time::Instant::now();
-            let h = generate(seed);
-            max_ms = max_ms.max(t.elapsed().as_secs_f64() * 1000.0);
-            if let Err(e) = h.validate() { println!("seed {seed}: {e}"); bad += 1; }
-            *nrooms.entry(h.rooms.len()).or_insert(0) += 1;
-            for r in &h.rooms { *kinds.entry(r.kind.name()).or_insert(0) += 1; }
-            for o in &h.objects { *cats.entry(o.category.name()).or_insert(0) += 1; }
-            nobj += h.objects.len();
-            if seed < 5 { println!("seed {seed}: {}x{} rooms {} doors {} objs {} uniq {}", h.width, h.depth, h.rooms.len(), h.doors.len(), h.objects.len(), h.unique_categories().len()); }
-        }
-        println!("total {:?}, max {max_ms:.1} ms, bad {bad}, objs/house {}", t0.elapsed(), nobj / 200);
-        println!("rooms {nrooms:?}");
-        println!("kinds {kinds:?}");
-        println!("cats {} {cats:?}", cats.len());
-    }
-}
+    use proptest::prelude::*;
+    use std::collections::BTreeSet;
+    use std::sync::OnceLock;
 
-#[cfg(test)]
-mod picture {
-    use super::*;
-    use crate::category::class_color;
-    #[test]
-    #[ignore]
-    fn draw_houses() {
-        for seed in [9u64, 16, 21] {
-            let h = generate(seed);
-            let s = 40.0;
-            let (w, d) = ((h.width * s) as u32 + 20, (h.depth * s) as u32 + 20);
-            let mut img = image::RgbImage::from_pixel(w, d, image::Rgb([255, 255, 255]));
-            let fill = |img: &mut image::RgbImage, r: [f32; 4], c: [u8; 3]| {
-                let x0 = (r[0] * s + 10.0).max(0.0) as u32;
-                let x1 = ((r[2] * s + 10.0) as u32).min(w);
-                let y0 = (r[1] * s + 10.0).max(0.0) as u32;
-                let y1 = ((r[3] * s + 10.0) as u32).min(d);
-                for y in y0..y1 { for x in x0..x1 { img.put_pixel(x, d - 1 - y, image::Rgb(c)); } }
-            };
-            let scene = Scene::new(&h);
-            let grid = NavGrid::new(&scene, AGENT_RADIUS);
-            for r in &h.rooms {
-                let c = match r.kind { RoomType::LivingRoom => [250,235,200], RoomType::Kitchen => [220,250,220], RoomType::Bedroom => [220,220,250], RoomType::Bathroom => [200,240,250], RoomType::DiningRoom => [250,220,230], RoomType::Office => [240,240,200], RoomType::Hallway => [230,230,230] };
-                fill(&mut img, [r.min[0], r.min[1], r.max[0], r.max[1]], c);
+    const N: u64 = 200;
+
+    /// Houses 0..N, generated once for all the tests that inspect them.
+    fn houses() -> &'static [House] {
+        static HOUSES: OnceLock<Vec<House>> = OnceLock::new();
+        HOUSES.get_or_init(|| (0..N).map(generate).collect())
+    }
+
+    fn rect_of(o: &Object) -> [f32; 4] {
+        footprint_rect(o.position, o.size, o.rotation)
+    }
+
+    fn front(o: &Object) -> [f32; 2] {
+        rotate([0.0, 1.0], o.rotation)
+    }
+
+    fn gap_between(a: [f32; 4], b: [f32; 4]) -> f32 {
+        let dx = (a[0] - b[2]).max(b[0] - a[2]).max(0.0);
+        let dy = (a[1] - b[3]).max(b[1] - a[3]).max(0.0);
+        dx.hypot(dy)
+    }
+
+    fn dot(a: [f32; 2], b: [f32; 2]) -> f32 {
+        a[0] * b[0] + a[1] * b[1]
+    }
+
+    fn towards(from: [f32; 2], to: [f32; 2]) -> [f32; 2] {
+        [to[0] - from[0], to[1] - from[1]]
+    }
+
+    /// Whether a door lies on a horizontal wall (one that contains its centre).
+    fn door_horizontal(h: &House, d: &Door) -> bool {
+        h.walls.iter().any(|w| {
+            let t = w.thickness / 2.0 + 1e-3;
+            (w.a[1] - w.b[1]).abs() < 1e-3
+                && (d.center[1] - w.a[1]).abs() <= t
+                && d.center[0] >= w.a[0].min(w.b[0])
+                && d.center[0] <= w.a[0].max(w.b[0])
+        })
+    }
+
+    fn is_multiple_of_grid(v: f32) -> bool {
+        (v / UNIT - (v / UNIT).round()).abs() < 1e-3
+    }
+
+    /// Everything a generated house must satisfy, for the property tests over configurations.
+    fn check_house(h: &House, config: &GenConfig) -> Result<(), String> {
+        h.validate().map_err(|e| e.to_string())?;
+        if h.rooms.is_empty() || h.rooms.len() > config.max_rooms {
+            return Err(format!("{} rooms", h.rooms.len()));
+        }
+        for v in [h.width, h.depth] {
+            if v < config.min_side - 1e-3 || v > config.max_side + 1e-3 || !is_multiple_of_grid(v) {
+                return Err(format!("footprint side {v}"));
             }
-            for y in 0..grid.ny() as i32 { for x in 0..grid.nx() as i32 {
-                if grid.is_free(x, y) { let cx = (x as f32 + 0.5) * 0.2; let cy = (y as f32 + 0.5) * 0.2; fill(&mut img, [cx - 0.02, cy - 0.02, cx + 0.02, cy + 0.02], [0, 160, 0]); }
-            }}
-            for b in &scene.boxes {
-                if b.object == crate::scene::NO_OBJECT {
-                    let c = if b.class == crate::category::CLASS_DOOR { [200, 120, 30] } else { [40, 40, 40] };
-                    if b.min[2] < 1.0 { fill(&mut img, [b.min[0], b.min[1], b.max[0], b.max[1]], c); }
+        }
+        let area: f32 = h.rooms.iter().map(|r| (r.max[0] - r.min[0]) * (r.max[1] - r.min[1])).sum();
+        if (area - h.width * h.depth).abs() > 1e-2 {
+            return Err(format!("rooms cover {area} m² of {} m²", h.width * h.depth));
+        }
+        let horizontal: Vec<bool> = h.doors.iter().map(|d| door_horizontal(h, d)).collect();
+        if !nav_ok(h, &horizontal) {
+            return Err("free space is not one component or a door cell is blocked".into());
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn same_seed_gives_byte_identical_houses() {
+        for seed in [0, 1, 42, 9_999, u64::MAX, house_seed(Split::Test, 3).unwrap()] {
+            let a = generate(seed);
+            assert_eq!(a.seed, Some(seed));
+            assert_eq!(a.to_json(), generate(seed).to_json(), "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn different_seeds_give_different_houses() {
+        let texts: BTreeSet<String> = houses().iter().take(50).map(House::to_json).collect();
+        assert_eq!(texts.len(), 50);
+        let plans: BTreeSet<String> = houses()
+            .iter()
+            .take(50)
+            .map(|h| format!("{:?}", h.rooms.iter().map(|r| (r.min, r.max)).collect::<Vec<_>>()))
+            .collect();
+        assert!(plans.len() >= 40, "only {} distinct floor plans in 50 houses", plans.len());
+    }
+
+    #[test]
+    fn every_house_validates_and_tiles_its_footprint_on_the_grid() {
+        let config = GenConfig::default();
+        for h in houses() {
+            check_house(h, &config).unwrap_or_else(|e| panic!("seed {:?}: {e}", h.seed));
+            for r in &h.rooms {
+                for v in [r.min[0], r.min[1], r.max[0], r.max[1]] {
+                    assert!(is_multiple_of_grid(v), "seed {:?}: room edge {v}", h.seed);
+                }
+                let (a, b) =
+                    ((r.max[0] - r.min[0]).min(r.max[1] - r.min[1]), (r.max[0] - r.min[0]).max(r.max[1] - r.min[1]));
+                if r.kind == RoomType::Hallway {
+                    assert!((1.2 - 1e-3..=1.6 + 1e-3).contains(&a), "hallway {a} m wide");
+                } else {
+                    assert!(a >= 2.0 - 1e-3 && b <= 3.0 * a + 1e-3, "seed {:?}: room {a} x {b}", h.seed);
                 }
             }
-            for o in &h.objects {
-                let [fx, fy] = o.footprint();
-                let r = [o.position[0] - fx / 2.0, o.position[1] - fy / 2.0, o.position[0] + fx / 2.0, o.position[1] + fy / 2.0];
-                let c = class_color(o.category.class_id());
-                if o.category == Category::Rug { fill(&mut img, r, [c[0] / 2 + 127, c[1] / 2 + 127, c[2] / 2 + 127]); continue; }
-                fill(&mut img, r, [0, 0, 0]);
-                fill(&mut img, [r[0] + 0.02, r[1] + 0.02, r[2] - 0.02, r[3] - 0.02], c);
-                // front marker
-                let f = rotate([0.0, 1.0], o.rotation);
-                let p = [o.position[0] + f[0] * (fx / 2.0 - 0.05), o.position[1] + f[1] * (fy / 2.0 - 0.05)];
-                fill(&mut img, [p[0] - 0.04, p[1] - 0.04, p[0] + 0.04, p[1] + 0.04], [255, 255, 255]);
+            for w in &h.walls {
+                assert_eq!(w.thickness, config.wall_thickness);
+                assert!(w.a.iter().chain(&w.b).all(|&v| is_multiple_of_grid(v)));
             }
-            img.save(format!("/tmp/house_{seed}.png")).unwrap();
-            println!("seed {seed}: {:?}", h.objects.iter().map(|o| o.category.name()).collect::<Vec<_>>());
         }
     }
-}
 
-#[cfg(test)]
-mod probe2 {
-    use super::*;
     #[test]
-    #[ignore]
-    fn probe_rates() {
-        let key = |k: RoomType| match k { RoomType::LivingRoom => Category::Television, RoomType::Kitchen => Category::Stove, RoomType::Bedroom => Category::Bed, RoomType::Bathroom => Category::Toilet, RoomType::DiningRoom => Category::DiningTable, RoomType::Office => Category::Desk, RoomType::Hallway => Category::ShoeRack };
-        let mut stats: BTreeMap<&str, (u32, u32)> = BTreeMap::new();
-        for seed in 0..400u64 {
-            let h = generate(seed);
-            for r in &h.rooms {
-                let c = key(r.kind);
-                let has = h.objects.iter().any(|o| o.room == r.id && o.category == c);
-                let e = stats.entry(r.kind.name()).or_insert((0, 0));
-                e.0 += 1; e.1 += has as u32;
-                if !has && seed < 60 && r.kind != RoomType::Hallway { println!("seed {seed} {} {:.1}x{:.1} doors {}", r.kind.name(), r.max[0]-r.min[0], r.max[1]-r.min[1], h.doors.iter().filter(|d| d.rooms.contains(&r.id)).count()); }
+    fn room_counts_and_footprints_cover_their_ranges() {
+        let counts: BTreeSet<usize> = houses().iter().map(|h| h.rooms.len()).collect();
+        assert_eq!(counts, (1..=8).collect::<BTreeSet<_>>());
+        let sides: Vec<f32> = houses().iter().flat_map(|h| [h.width, h.depth]).collect();
+        assert!(sides.iter().all(|&s| (6.0..=20.0).contains(&s)));
+        let lo = sides.iter().copied().fold(f32::INFINITY, f32::min);
+        let hi = sides.iter().copied().fold(0.0, f32::max);
+        assert!(lo <= 6.5 && hi >= 14.0, "footprint sides only span {lo}..{hi} m");
+    }
+
+    #[test]
+    fn every_room_type_and_at_least_thirty_categories_occur() {
+        let kinds: BTreeSet<&str> = houses().iter().flat_map(|h| h.rooms.iter().map(|r| r.kind.name())).collect();
+        assert_eq!(kinds.len(), RoomType::ALL.len(), "{kinds:?}");
+        let cats: BTreeSet<Category> = houses().iter().flat_map(|h| h.objects.iter().map(|o| o.category)).collect();
+        assert!(cats.len() >= 30, "only {} categories: {cats:?}", cats.len());
+        let mean = houses().iter().map(|h| h.objects.len()).sum::<usize>() as f32 / N as f32;
+        assert!(mean >= 10.0, "only {mean} objects per house");
+    }
+
+    #[test]
+    fn most_categories_are_unique_and_targets_exist() {
+        use Category::*;
+        for h in houses() {
+            for c in
+                [Sofa, Television, TvStand, CoffeeTable, Refrigerator, Stove, Microwave, DiningTable, Piano, Monitor]
+            {
+                assert!(h.objects.iter().filter(|o| o.category == c).count() <= 1, "seed {:?}: {c:?} repeats", h.seed);
+            }
+            if h.objects.len() >= 3 {
+                assert!(!h.unique_categories().is_empty(), "seed {:?} has no target", h.seed);
             }
         }
-        println!("{stats:?}");
+        let mean = houses().iter().map(|h| h.unique_categories().len()).sum::<usize>() as f32 / N as f32;
+        assert!(mean >= 8.0, "only {mean} target categories per house");
+    }
+
+    #[test]
+    fn instance_colours_and_patterns_vary() {
+        let sofas: Vec<&Object> =
+            houses().iter().flat_map(|h| &h.objects).filter(|o| o.category == Category::Sofa).collect();
+        let colours: BTreeSet<[u8; 3]> = sofas.iter().map(|o| o.color).collect();
+        let patterns: BTreeSet<String> = sofas.iter().map(|o| format!("{:?}", o.pattern)).collect();
+        assert!(sofas.len() >= 50 && colours.len() * 10 >= sofas.len() * 9 && patterns.len() >= 3);
+        let sizes: BTreeSet<String> = sofas.iter().map(|o| format!("{:?}", o.size)).collect();
+        assert!(sizes.len() * 10 >= sofas.len() * 9);
+        for o in &sofas {
+            let n = nominal_size(Category::Sofa);
+            assert!((0..3).all(|k| o.size[k] >= n[k] * 0.86 && o.size[k] <= n[k] * 1.16), "{:?}", o.size);
+        }
+        let floors: BTreeSet<String> =
+            houses().iter().flat_map(|h| h.rooms.iter().map(|r| format!("{:?}", r.floor.pattern))).collect();
+        let walls: BTreeSet<String> =
+            houses().iter().flat_map(|h| h.rooms.iter().map(|r| format!("{:?}", r.wall.pattern))).collect();
+        assert!(floors.len() >= 3 && walls.len() >= 3, "{floors:?} {walls:?}");
+    }
+
+    #[test]
+    fn doors_connect_every_room_with_bathrooms_as_leaves() {
+        let mut loops = 0;
+        for h in houses() {
+            let n = h.rooms.len();
+            let mut seen = vec![false; n];
+            seen[0] = true;
+            let mut stack = vec![0usize];
+            while let Some(r) = stack.pop() {
+                for d in &h.doors {
+                    let [a, b] = d.rooms.map(|x| x as usize);
+                    for (p, q) in [(a, b), (b, a)] {
+                        if p == r && !seen[q] {
+                            seen[q] = true;
+                            stack.push(q);
+                        }
+                    }
+                }
+            }
+            assert!(seen.iter().all(|&s| s), "seed {:?}: rooms not connected", h.seed);
+            loops += usize::from(h.doors.len() > n - 1);
+            for r in h.rooms.iter().filter(|r| r.kind == RoomType::Bathroom && n > 1) {
+                assert_eq!(h.doors.iter().filter(|d| d.rooms.contains(&r.id)).count(), 1, "seed {:?}", h.seed);
+            }
+            for d in &h.doors {
+                assert!((0.9..=1.1).contains(&d.width) && d.height == DOOR_HEIGHT);
+                assert!(d.width - 0.1 >= 0.8 - 1e-4, "clear width between the jambs");
+            }
+        }
+        assert!(loops >= 10, "only {loops} houses have a door loop");
+    }
+
+    #[test]
+    fn free_space_is_one_component_and_every_door_cell_is_free() {
+        for h in houses() {
+            let grid = NavGrid::new(&Scene::new(h), AGENT_RADIUS);
+            let (_, count) = grid.components();
+            assert_eq!(count, 1, "seed {:?}", h.seed);
+            assert!(grid.free_count() > 50);
+            for d in &h.doors {
+                for (x, y) in door_cells(d, door_horizontal(h, d)) {
+                    assert!(grid.is_free(x, y), "seed {:?}: door {:?} cell ({x}, {y}) blocked", h.seed, d.center);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn objects_keep_clear_of_each_other_and_of_doors() {
+        for h in houses() {
+            let t = h.walls[0].thickness;
+            let standing: Vec<&Object> =
+                h.objects.iter().filter(|o| o.category != Category::Rug && o.elevation == 0.0).collect();
+            for (i, a) in standing.iter().enumerate() {
+                for b in &standing[i + 1..] {
+                    assert!(!overlaps(rect_of(a), rect_of(b)), "seed {:?}: {a:?} overlaps {b:?}", h.seed);
+                }
+                for d in &h.doors {
+                    let half = (d.width + DOOR_ZONE_EXTRA) / 2.0;
+                    let depth = t / 2.0 + DOOR_ZONE_DEPTH;
+                    let z = if door_horizontal(h, d) {
+                        [d.center[0] - half, d.center[1] - depth, d.center[0] + half, d.center[1] + depth]
+                    } else {
+                        [d.center[0] - depth, d.center[1] - half, d.center[0] + depth, d.center[1] + half]
+                    };
+                    assert!(!overlaps(rect_of(a), z), "seed {:?}: {:?} in front of a door", h.seed, a.category);
+                }
+            }
+            // elevated objects stand on a support in the same room whose top is their base
+            for o in h.objects.iter().filter(|o| o.elevation > 0.0) {
+                let r = rect_of(o);
+                let support = h.objects.iter().find(|s| {
+                    s.elevation == 0.0 && s.room == o.room && inside(r, rect_of(s)) && {
+                        let top = if s.category == Category::KitchenCabinet { s.size[2] * 0.38 } else { s.size[2] };
+                        (top - o.elevation).abs() < 2e-3
+                    }
+                });
+                let expected = match o.category {
+                    Category::Television => Category::TvStand,
+                    Category::Monitor => Category::Desk,
+                    Category::Microwave => Category::KitchenCabinet,
+                    c => panic!("unexpected elevated {c:?}"),
+                };
+                assert_eq!(support.map(|s| s.category), Some(expected), "seed {:?}", h.seed);
+                if o.category == Category::Microwave {
+                    assert!((0.8..=1.0).contains(&o.elevation), "worktop at {}", o.elevation);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn wall_furniture_has_its_back_to_a_wall() {
+        use Category::*;
+        let mut checked = 0;
+        for h in houses() {
+            let t = h.walls[0].thickness;
+            for o in h.objects.iter().filter(|o| {
+                [Wardrobe, Bookshelf, TvStand, Refrigerator, KitchenCabinet, Toilet, Sink, Dresser, Piano]
+                    .contains(&o.category)
+            }) {
+                let room = &h.rooms[o.room as usize];
+                let r = rect_of(o);
+                // distance from the object's back face to the wall face behind it
+                let back = match o.rotation {
+                    0 => r[1] - (room.min[1] + t / 2.0),
+                    1 => (room.max[0] - t / 2.0) - r[2],
+                    2 => (room.max[1] - t / 2.0) - r[3],
+                    _ => r[0] - (room.min[0] + t / 2.0),
+                };
+                assert!((0.05..=0.15).contains(&back), "seed {:?}: {:?} is {back} m from its wall", h.seed, o.category);
+                checked += 1;
+            }
+        }
+        assert!(checked > 300);
+    }
+
+    #[test]
+    fn every_television_faces_a_sofa_that_faces_it() {
+        let mut n = 0;
+        for h in houses() {
+            for tv in h.objects.iter().filter(|o| o.category == Category::Television) {
+                let ok = h.objects.iter().any(|s| {
+                    s.category == Category::Sofa && s.room == tv.room && {
+                        let v = towards(s.position, tv.position);
+                        let lateral = dot(v, rotate([1.0, 0.0], s.rotation)).abs();
+                        dot(v, front(s)) > 1.0 && lateral < s.size[0] / 2.0 && dot(v, front(tv)) < 0.0
+                    }
+                });
+                assert!(ok, "seed {:?}: television without a sofa facing it", h.seed);
+                n += 1;
+            }
+        }
+        assert!(n >= 100, "only {n} televisions");
+    }
+
+    #[test]
+    fn nightstands_flank_their_bed() {
+        let mut n = 0;
+        for h in houses() {
+            for ns in h.objects.iter().filter(|o| o.category == Category::Nightstand) {
+                let ok = h.objects.iter().any(|b| {
+                    b.category == Category::Bed && b.room == ns.room && b.rotation == ns.rotation && {
+                        let v = towards(b.position, ns.position);
+                        let lateral = dot(v, rotate([1.0, 0.0], b.rotation)).abs();
+                        gap_between(rect_of(b), rect_of(ns)) <= 0.1 && lateral >= b.size[0] / 2.0
+                    }
+                });
+                assert!(ok, "seed {:?}: nightstand away from a bed", h.seed);
+                n += 1;
+            }
+        }
+        assert!(n >= 100, "only {n} nightstands");
+    }
+
+    #[test]
+    fn dining_chairs_surround_and_face_a_table() {
+        let mut n = 0;
+        for h in houses() {
+            for c in h.objects.iter().filter(|o| o.category == Category::DiningChair) {
+                let ok = h.objects.iter().any(|t| {
+                    t.category == Category::DiningTable && t.room == c.room && {
+                        let v = towards(c.position, t.position);
+                        gap_between(rect_of(t), rect_of(c)) <= 0.8 && dot(v, front(c)) > 0.5 * v[0].hypot(v[1])
+                    }
+                });
+                assert!(ok, "seed {:?}: dining chair not at a table", h.seed);
+                n += 1;
+            }
+            for t in h.objects.iter().filter(|o| o.category == Category::DiningTable) {
+                let chairs =
+                    h.objects.iter().filter(|c| c.category == Category::DiningChair && c.room == t.room).count();
+                assert!(chairs >= 2, "seed {:?}: a dining table with {chairs} chairs", h.seed);
+            }
+        }
+        assert!(n >= 100, "only {n} dining chairs");
+    }
+
+    #[test]
+    fn desks_have_their_chair_and_monitor_in_front_and_on_top() {
+        let mut n = 0;
+        for h in houses() {
+            for m in h.objects.iter().filter(|o| o.category == Category::Monitor) {
+                let desk = h.objects.iter().find(|d| d.category == Category::Desk && inside(rect_of(m), rect_of(d)));
+                let desk = desk.unwrap_or_else(|| panic!("seed {:?}: monitor off a desk", h.seed));
+                assert_eq!(m.rotation, desk.rotation);
+                n += 1;
+            }
+            for c in h.objects.iter().filter(|o| o.category == Category::OfficeChair) {
+                let ok = h.objects.iter().any(|d| {
+                    d.category == Category::Desk && gap_between(rect_of(d), rect_of(c)) <= 0.2 && {
+                        let v = towards(c.position, d.position);
+                        dot(v, front(c)) > 0.0
+                    }
+                });
+                assert!(ok, "seed {:?}: office chair away from a desk", h.seed);
+            }
+        }
+        assert!(n >= 20, "only {n} monitors");
+    }
+
+    #[test]
+    fn splits_have_disjoint_seeds_and_generate_split_is_deterministic() {
+        let mut seen = BTreeSet::new();
+        for split in Split::ALL {
+            for index in [0, 1, 2, 1000, SPLIT_INDEX_LIMIT - 1] {
+                let seed = house_seed(split, index).unwrap();
+                assert!(seen.insert(seed), "seed {seed} repeats");
+                assert_eq!(Split::of_seed(seed), Some((split, index)));
+            }
+            assert!(house_seed(split, 0).unwrap() >= N, "split seeds overlap the small hand-picked seeds");
+            assert_eq!(
+                house_seed(split, SPLIT_INDEX_LIMIT),
+                Err(ProcgenError::IndexOutOfRange { split, index: SPLIT_INDEX_LIMIT })
+            );
+            let a = generate_split(split, 5).unwrap();
+            assert_eq!(a.to_json(), generate_split(split, 5).unwrap().to_json());
+            assert_eq!(a, generate(house_seed(split, 5).unwrap()));
+        }
+        assert_ne!(generate_split(Split::Train, 5).unwrap(), generate_split(Split::Val, 5).unwrap());
+        assert!(generate_split(Split::Test, u64::MAX).unwrap_err().to_string().contains("out of range"));
+        assert_eq!(Split::of_seed(7), None);
+    }
+
+    #[test]
+    fn split_names_parse_and_display() {
+        for split in Split::ALL {
+            assert_eq!(split.to_string().parse::<Split>(), Ok(split));
+            assert_eq!(split.to_string(), split.name());
+        }
+        let err = "training".parse::<Split>().unwrap_err();
+        assert_eq!(err, ProcgenError::UnknownSplit("training".into()));
+        assert!(err.to_string().contains("unknown split \"training\""));
+    }
+
+    #[test]
+    fn invalid_configs_are_refused() {
+        let ok = GenConfig::default();
+        assert_eq!(ok.validate(), Ok(()));
+        let bad = [
+            GenConfig { min_rooms: 0, ..ok.clone() },
+            GenConfig { min_rooms: 5, max_rooms: 4, ..ok.clone() },
+            GenConfig { max_rooms: MAX_ROOMS + 1, ..ok.clone() },
+            GenConfig { min_side: 12.0, max_side: 10.0, ..ok.clone() },
+            GenConfig { min_side: f32::NAN, ..ok.clone() },
+            GenConfig { max_side: 1e9, ..ok.clone() },
+            GenConfig { wall_thickness: 0.5, ..ok.clone() },
+            GenConfig { min_side: 8.05, max_side: 8.15, ..ok.clone() },
+            GenConfig { wall_height: 2.0, ..ok.clone() },
+        ];
+        for c in bad {
+            let e = generate_with(&c, 1).unwrap_err();
+            assert!(
+                matches!(e, ProcgenError::InvalidConfig(_)) && e.to_string().starts_with("invalid generator config")
+            );
+        }
+        assert_eq!(generate_with(&ok, 17).unwrap(), generate(17));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
+        #[test]
+        fn any_valid_config_gives_valid_navigable_houses(
+            seed in any::<u64>(),
+            min_rooms in 1usize..=6,
+            extra_rooms in 0usize..=4,
+            min_side in 6.0f32..12.0,
+            extra_side in 0.0f32..10.0,
+            wall_thickness in 0.06f32..0.16,
+            wall_height in 2.4f32..3.5,
+        ) {
+            let config = GenConfig {
+                min_rooms,
+                max_rooms: (min_rooms + extra_rooms).min(MAX_ROOMS),
+                min_side,
+                max_side: min_side + extra_side.max(0.2),
+                wall_thickness,
+                wall_height,
+            };
+            let h = generate_with(&config, seed).unwrap();
+            prop_assert_eq!(h.seed, Some(seed));
+            prop_assert_eq!(h.wall_height, wall_height);
+            if let Err(e) = check_house(&h, &config) {
+                return Err(TestCaseError::fail(e));
+            }
+            prop_assert_eq!(generate_with(&config, seed).unwrap().to_json(), h.to_json());
+        }
     }
 }

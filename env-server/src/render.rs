@@ -571,7 +571,7 @@ impl Textures {
                     let row = (y / 8) as i32;
                     let off = (hash2(row, 7) % TEX as u32) as usize;
                     let plank = ((x + off) / 32) as i32;
-                    if y % 8 == 0 || (x + off) % 32 == 0 {
+                    if y.is_multiple_of(8) || (x + off).is_multiple_of(32) {
                         0.7
                     } else {
                         0.86 + (hash2(row, plank) & 0xff) as f32 * (0.14 / 255.0)
@@ -698,7 +698,7 @@ mod tests {
                 match f.semantic[p] {
                     c if c == CLASS_FLOOR => assert!(wz.abs() < 1e-3, "floor z {wz}"),
                     c if c == CLASS_CEILING => assert!((wz - 2.5).abs() < 1e-3),
-                    c if c == CLASS_WALL => assert!(wx > 3.94 || wy < 0.06 || wy > 3.94, "wall at {wx},{wy}"),
+                    c if c == CLASS_WALL => assert!(wx > 3.94 || !(0.06..=3.94).contains(&wy), "wall at {wx},{wy}"),
                     _ => {
                         let on_face = (wx - 2.5).abs() < 1e-3
                             || (wz - 1.0).abs() < 1e-3

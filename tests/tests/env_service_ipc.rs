@@ -4,6 +4,8 @@
 //! Every test uses its own service name (process id + counter): iceoryx2 state lives in the
 //! system temp dir and POSIX shared memory, shared by tests running in parallel.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -12,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use cogmap_env::episode::EpisodeConfig;
-use cogmap_env::service::ipc::{ErrorCode, IpcEnvClient, IpcError, serve_ipc};
+use cogmap_env::service::ipc::{ErrorCode, IpcEnvClient, IpcError, IpcServerConfig, serve_ipc_with};
 use cogmap_env::service::{ClientError, EnvClient, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig};
 
 /// Upper bound for things that must happen "soon" (generous: the CI machine is loaded).
@@ -42,12 +44,16 @@ struct Served {
 
 impl Served {
     fn start(config: PoolConfig) -> Served {
+        Served::start_with(config, IpcServerConfig::default())
+    }
+
+    fn start_with(config: PoolConfig, ipc: IpcServerConfig) -> Served {
         let name = unique_name();
         let pool = Arc::new(EnvPool::new(config));
         let shutdown = Arc::new(AtomicBool::new(false));
         let thread = {
             let (name, pool, shutdown) = (name.clone(), pool.clone(), shutdown.clone());
-            std::thread::spawn(move || serve_ipc(&name, pool, shutdown))
+            std::thread::spawn(move || serve_ipc_with(&name, pool, shutdown, &ipc))
         };
         Served { name, pool, shutdown, thread: Some(thread) }
     }
@@ -69,8 +75,16 @@ impl Served {
 }
 
 impl Drop for Served {
+    /// Stops the server so that it releases its iceoryx2 resources before the process exits.
     fn drop(&mut self) {
         self.shutdown.store(true, Ordering::Release);
+        if let Some(thread) = self.thread.take() {
+            let (tx, rx) = mpsc::channel();
+            std::thread::spawn(move || {
+                let _ = tx.send(thread.join());
+            });
+            let _ = rx.recv_timeout(PATIENCE);
+        }
     }
 }
 
@@ -129,9 +143,15 @@ fn create_and_step_round_trip_deliver_what_the_pool_computes() {
     assert_eq!(first.target_mask.len(), 16 * 16);
     assert!(first.depth.iter().any(|&d| d > 0.0), "depth carries no data");
 
+    let mut reused = Vec::new();
     for round in 0..12u32 {
         let actions: Vec<u32> = (0..3).map(|k| (round + k) % 6).collect();
-        let a = client.step_blocking(&ids, &actions).unwrap();
+        let a = if round % 2 == 0 {
+            client.step_blocking(&ids, &actions).unwrap()
+        } else {
+            client.step_into(&ids, &actions, &mut reused).unwrap();
+            reused.clone()
+        };
         let b = direct.step(&local_ids, &actions).unwrap();
         assert_eq!(a.iter().map(|o| o.env_id).collect::<Vec<_>>(), ids, "observations out of request order");
         same_but_id(&a, &b);
@@ -184,6 +204,37 @@ fn bad_input_gets_its_error_code_and_the_server_keeps_serving() {
     assert_eq!(served.pool.active(), 2);
     let after = client.step_blocking(&ids, &[1, 2]).unwrap();
     assert_eq!(after.iter().map(|o| o.step).collect::<Vec<_>>(), vec![1, 1]);
+}
+
+#[test]
+fn an_oversized_response_is_refused_without_leaking_environments() {
+    // one 16x16 observation with rgb, depth, semantics and mask takes 8544 bytes
+    let ipc = IpcServerConfig { max_response_bytes: 32 << 10, ..IpcServerConfig::default() };
+    let served = Served::start_with(PoolConfig::default(), ipc);
+    let mut client = served.connect();
+    let small = client.create_blocking(&houses(1..3), &small_spec(), &EpisodeConfig::default(), 1).unwrap();
+    let e = client.create_blocking(&houses(3..7), &small_spec(), &EpisodeConfig::default(), 1).unwrap_err();
+    assert_eq!(remote_code(&e), Some(ErrorCode::ResourceExhausted), "{e}");
+    assert_eq!(served.pool.active(), 2, "the refused create left environments behind");
+    let ids: Vec<u64> = small.iter().map(|o| o.env_id).collect();
+    assert_eq!(client.step_blocking(&ids, &[0, 0]).unwrap().len(), 2);
+}
+
+#[test]
+fn environments_idle_past_the_lease_are_closed_while_the_client_stays() {
+    let ipc = IpcServerConfig {
+        lease: Duration::from_millis(1),
+        housekeeping: Duration::from_millis(10),
+        ..Default::default()
+    };
+    let served = Served::start_with(PoolConfig::default(), ipc);
+    let mut client = served.connect();
+    let obs = client.create_blocking(&houses(1..3), &small_spec(), &EpisodeConfig::default(), 1).unwrap();
+    wait_until("the idle environments are closed", || served.pool.active() == 0);
+    let e = client.step_blocking(&[obs[0].env_id], &[0]).unwrap_err();
+    assert_eq!(remote_code(&e), Some(ErrorCode::NotFound), "{e}");
+    // the session itself is still good
+    assert_eq!(client.create_blocking(&houses(1..2), &small_spec(), &EpisodeConfig::default(), 1).unwrap().len(), 1);
 }
 
 #[test]

@@ -4,9 +4,13 @@
 //! A server started with `serve_ipc(NAME, ..)` opens three iceoryx2 services:
 //! - `NAME`: request-response, `[u8]` requests and `[u8]` responses, exactly one server. A request
 //!   is one op byte and a protobuf message: op 1 a `cogmap.v1.SessionRequest` (create / step /
-//!   reset / close: small control messages), op 2 a `cogmap.v1.InfoRequest`. Responses use the little-endian layout below, written by the server straight into
-//!   the loaned shared-memory response, so a batch of observations is never copied into an
-//!   intermediate buffer on the server and is parsed in place on the client.
+//!   reset / close: small control messages), op 2 a `cogmap.v1.InfoRequest`. Responses use the
+//!   little-endian layout below, written by the server straight into the loaned shared-memory
+//!   response, so a batch of observations is never copied into an intermediate buffer on the
+//!   server and is parsed in place on the client (`IpcEnvClient::step_with` borrows the sample;
+//!   `step_into` copies into reused buffers; `step_blocking` and the `EnvClient` impl allocate).
+//!   The response segment starts at `IpcServerConfig::initial_response_bytes` per sample and grows
+//!   by powers of two; a reply larger than `max_response_bytes` becomes a ResourceExhausted error.
 //! - `NAME/wake-server` (event): a client notifies after sending a request, so the idle server
 //!   sleeps in `Listener::timed_wait` instead of polling.
 //! - `NAME/wake-clients` (event): the server notifies after every response; a waiting client
@@ -213,6 +217,8 @@ impl ServiceNames {
 #[derive(Debug)]
 enum Reply {
     Observations(Vec<Observation>),
+    /// Observations of freshly created environments (encoded like `Observations`).
+    Created(Vec<Observation>),
     Closed(usize),
     Error(ErrorCode, String),
     Info(Vec<u8>),
@@ -233,7 +239,7 @@ impl Reply {
     fn encoded_len(&self) -> usize {
         RESPONSE_HEADER_LEN
             + match self {
-                Reply::Observations(obs) => obs.iter().map(record_len).sum(),
+                Reply::Observations(obs) | Reply::Created(obs) => obs.iter().map(record_len).sum(),
                 Reply::Closed(_) => 0,
                 Reply::Error(_, message) => message.len(),
                 Reply::Info(bytes) => bytes.len(),
@@ -246,7 +252,7 @@ impl Reply {
             u32::try_from(n).map(|_| ()).map_err(|_| format!("{what} of {n} does not fit the IPC layout"))
         };
         match self {
-            Reply::Observations(obs) => {
+            Reply::Observations(obs) | Reply::Created(obs) => {
                 fits(obs.len(), "a batch")?;
                 for o in obs {
                     fits(o.rgb.len(), "rgb bytes")?;
@@ -269,7 +275,7 @@ impl Reply {
     fn encode(&self, out: &mut [MaybeUninit<u8>]) {
         let mut w = Writer { out, pos: 0 };
         let (kind, code, count) = match self {
-            Reply::Observations(obs) => (KIND_OBSERVATIONS, 0, obs.len()),
+            Reply::Observations(obs) | Reply::Created(obs) => (KIND_OBSERVATIONS, 0, obs.len()),
             Reply::Closed(n) => (KIND_CLOSED, 0, *n),
             Reply::Error(code, message) => (KIND_ERROR, code.to_wire(), message.len()),
             Reply::Info(bytes) => (KIND_INFO, 0, bytes.len()),
@@ -280,7 +286,7 @@ impl Reply {
         w.u32(count as u32);
         w.u32(0);
         match self {
-            Reply::Observations(obs) => obs.iter().for_each(|o| encode_record(&mut w, o)),
+            Reply::Observations(obs) | Reply::Created(obs) => obs.iter().for_each(|o| encode_record(&mut w, o)),
             Reply::Closed(_) => {}
             Reply::Error(_, message) => w.bytes(message.as_bytes()),
             Reply::Info(bytes) => w.bytes(bytes),
@@ -345,11 +351,20 @@ impl Writer<'_> {
     }
 
     fn f32s(&mut self, values: &[f32]) {
-        let end = self.pos + values.len() * 4;
-        for (dst, v) in self.out[self.pos..end].chunks_exact_mut(4).zip(values) {
-            dst.write_copy_of_slice(&v.to_le_bytes());
+        #[cfg(target_endian = "little")]
+        {
+            // SAFETY: f32 has no padding and every byte of it is initialised; u8 needs no alignment.
+            let bytes = unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), size_of_val(values)) };
+            self.bytes(bytes);
         }
-        self.pos = end;
+        #[cfg(not(target_endian = "little"))]
+        {
+            let end = self.pos + values.len() * 4;
+            for (dst, v) in self.out[self.pos..end].chunks_exact_mut(4).zip(values) {
+                dst.write_copy_of_slice(&v.to_le_bytes());
+            }
+            self.pos = end;
+        }
     }
 
     /// Zero-fills whatever is left (nothing, when the length was computed right), so that the
@@ -417,6 +432,37 @@ impl ObservationView<'_> {
     /// The depth values in metres.
     pub fn depth(&self) -> impl ExactSizeIterator<Item = f32> + '_ {
         self.depth_le.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    /// Overwrites `out` with this observation, reusing its buffers (no allocation once they are
+    /// large enough).
+    pub fn copy_into(&self, out: &mut Observation) {
+        fn refill(dst: &mut Vec<u8>, src: &[u8]) {
+            dst.clear();
+            dst.extend_from_slice(src);
+        }
+        out.env_id = self.env_id;
+        out.episode = self.episode;
+        out.step = self.step;
+        out.reward = self.reward;
+        out.done = self.done;
+        out.success = self.success;
+        out.collision = self.collision;
+        out.target = self.target;
+        out.target_pixels = self.target_pixels;
+        out.min_steps = self.min_steps;
+        out.episode_min_steps = self.episode_min_steps;
+        out.agent = self.agent;
+        out.width = self.width;
+        out.height = self.height;
+        out.map_size = self.map_size;
+        refill(&mut out.rgb, self.rgb);
+        out.depth.clear();
+        out.depth.extend(self.depth());
+        refill(&mut out.semantic, self.semantic);
+        refill(&mut out.free_space_map, self.free_space_map);
+        refill(&mut out.semantic_maps, self.semantic_maps);
+        refill(&mut out.target_mask, self.target_mask);
     }
 
     /// An owned copy.
@@ -709,7 +755,7 @@ pub fn serve_ipc_with(
             next_housekeeping = Instant::now() + config.housekeeping;
         }
         if served == 0 {
-            let wait = config.housekeeping.min(WAIT_SLICE);
+            let wait = config.housekeeping.clamp(Duration::from_millis(1), WAIT_SLICE);
             if let Err(e) = listener.timed_wait(|_| {}, wait) {
                 tracing::warn!("iceoryx2 listener wait failed: {e:?}");
                 std::thread::sleep(wait);
@@ -748,9 +794,30 @@ impl ServerState {
             served += 1;
             let pool = &self.pool;
             let owner = *self.owners.entry(active.origin()).or_insert_with(|| pool.new_owner());
-            let reply = handle(&self.pool, &self.service_name, owner, active.payload());
-            if let Err(e) = send_reply(&active, reply, self.config.max_response_bytes) {
+            // a bug in the simulator must not take the server down with it
+            let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                handle(&self.pool, &self.service_name, owner, active.payload())
+            }))
+            .unwrap_or_else(|panic| {
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                tracing::error!("the environment server panicked on a request: {what}");
+                Reply::Error(ErrorCode::Internal, format!("the server failed on this request: {what}"))
+            });
+            // environments whose creation the client never learns of would only wait for the lease
+            let created: Vec<u64> = match &reply {
+                Reply::Created(obs) => obs.iter().map(|o| o.env_id).collect(),
+                _ => Vec::new(),
+            };
+            let delivered = send_reply(&active, reply, self.config.max_response_bytes).unwrap_or_else(|e| {
                 tracing::warn!("iceoryx2 response to a client failed: {e}");
+                false
+            });
+            if !delivered && !created.is_empty() {
+                self.pool.close(&created);
             }
             drop(active);
             if let Err(e) = notifier.notify() {
@@ -816,7 +883,7 @@ fn handle_session(pool: &EnvPool, owner: u64, body: &[u8]) -> Reply {
         Err(e) => return Reply::Error(ErrorCode::InvalidArgument, format!("undecodable session request: {e}")),
     };
     let result = match request {
-        Request::Create(c) => create(pool, owner, &c).map(Reply::Observations),
+        Request::Create(c) => create(pool, owner, &c).map(Reply::Created),
         Request::Step(s) => pool.step(&s.env_ids, &s.actions).map(Reply::Observations),
         Request::Reset(r) => pool.reset(&r.env_ids).map(Reply::Observations),
         Request::Close(c) => Ok(Reply::Closed(pool.close(&c.env_ids))),
@@ -833,28 +900,30 @@ fn create(pool: &EnvPool, owner: u64, req: &pb::CreateEnvsRequest) -> Result<Vec
 
 /// Writes `reply` straight into a loaned response sample and sends it. A reply too large for
 /// the limit, or one the shared memory cannot hold, goes out as an error response instead.
+/// Returns whether `reply` itself (not an error in its place) was sent.
 fn send_reply(
     active: &iceoryx2::active_request::ActiveRequest<Svc, [u8], (), [u8], ()>,
     reply: Reply,
     max_bytes: usize,
-) -> Result<(), String> {
+) -> Result<bool, String> {
     let len = reply.encoded_len();
     let reply = match reply.check_fields() {
         Err(e) => Reply::Error(ErrorCode::ResourceExhausted, e),
         Ok(()) if len > max_bytes => Reply::Error(
             ErrorCode::ResourceExhausted,
-            format!("a response of {len} bytes exceeds the IPC limit of {max_bytes} bytes; step fewer environments"),
+            format!("a response of {len} bytes exceeds the IPC limit of {max_bytes} bytes; use smaller batches"),
         ),
         Ok(()) => reply,
     };
+    let is_error = matches!(reply, Reply::Error(..));
     match write_and_send(active, &reply) {
-        Ok(()) => Ok(()),
-        Err(e) if !matches!(reply, Reply::Error(..)) => {
+        Ok(()) => Ok(!is_error),
+        Err(e) if !is_error => {
             let fallback = Reply::Error(
                 ErrorCode::ResourceExhausted,
-                format!("unable to deliver a response of {} bytes through shared memory: {e}", reply.encoded_len()),
+                format!("unable to deliver a response of {len} bytes through shared memory: {e}"),
             );
-            write_and_send(active, &fallback)
+            write_and_send(active, &fallback).map(|()| false)
         }
         Err(e) => Err(e),
     }
@@ -1000,6 +1069,25 @@ impl IpcEnvClient {
     pub fn step_blocking(&mut self, ids: &[u64], actions: &[u32]) -> Result<Vec<Observation>, IpcError> {
         let obs = self.step_with(ids, actions, |views| views.iter().map(ObservationView::to_observation).collect())?;
         expect_count(obs, ids.len())
+    }
+
+    /// Steps like `step_blocking`, but overwrites `out` (resized to the batch) reusing its
+    /// buffers: the cheapest way to get owned observations every step.
+    pub fn step_into(&mut self, ids: &[u64], actions: &[u32], out: &mut Vec<Observation>) -> Result<(), IpcError> {
+        self.step_with(ids, actions, |views| {
+            out.truncate(views.len());
+            for (k, view) in views.iter().enumerate() {
+                match out.get_mut(k) {
+                    Some(slot) => view.copy_into(slot),
+                    None => out.push(view.to_observation()),
+                }
+            }
+        })?;
+        if out.len() == ids.len() {
+            Ok(())
+        } else {
+            Err(IpcError::Protocol(format!("{} observations for {} environments", out.len(), ids.len())))
+        }
     }
 
     /// Steps like `step_blocking`, but hands `f` the observations read in place from shared
@@ -1191,6 +1279,7 @@ impl EnvClient for IpcEnvClient {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 
@@ -1201,8 +1290,8 @@ mod tests {
             episode: 7 + env_id,
             step: 3,
             reward: 0.125,
-            done: env_id % 2 == 0,
-            success: env_id % 3 == 0,
+            done: env_id.is_multiple_of(2),
+            success: env_id.is_multiple_of(3),
             collision: true,
             target: Category::ALL[(env_id as usize) % Category::ALL.len()],
             target_pixels: 11,

@@ -11,6 +11,7 @@ use cogmap_env::episode::EpisodeConfig;
 use cogmap_env::procgen::Split;
 use cogmap_env::service::client::{EnvClient, GrpcEnvClient};
 use cogmap_env::service::grpc::{ServerConfig, parse_split, serve_grpc};
+use cogmap_env::service::ipc::IpcEnvClient;
 use cogmap_env::service::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -43,10 +44,10 @@ pub struct EnvServerArgs {
 
 /// Runs the env-server until Ctrl-C.
 pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
-    if args.threads > 0 {
-        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global() {
-            tracing::warn!("could not size the worker pool to {} threads: {e}", args.threads);
-        }
+    if args.threads > 0
+        && let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global()
+    {
+        tracing::warn!("could not size the worker pool to {} threads: {e}", args.threads);
     }
     let config = ServerConfig {
         pool: PoolConfig { max_envs: args.max_envs, max_batch: args.max_batch, ..PoolConfig::default() },
@@ -121,6 +122,9 @@ pub struct EnvClientArgs {
     /// The env-server's gRPC address.
     #[arg(long, default_value = "127.0.0.1:50051")]
     pub addr: String,
+    /// Use the env-server's iceoryx2 service of this name (same host) instead of gRPC.
+    #[arg(long)]
+    pub ipc: Option<String>,
     /// Batches to step (each steps every environment once).
     #[arg(long, default_value_t = 100)]
     pub steps: u64,
@@ -224,13 +228,22 @@ fn client_houses(args: &EnvClientArgs) -> anyhow::Result<Vec<HouseSource>> {
     })
 }
 
-/// Runs `cogmap env-client`: random actions against a server, one JSON summary line on stdout.
+/// Runs `cogmap env-client`: random actions against a server (gRPC, or iceoryx2 with `--ipc`),
+/// one JSON summary line on stdout.
 pub async fn run_env_client(args: EnvClientArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.envs > 0, "--envs must be at least 1");
     let houses = client_houses(&args)?;
     let spec = ObsSpec { width: args.width, height: args.height, ..ObsSpec::default() };
-    let mut client = GrpcEnvClient::connect(&args.addr).await?;
-    let summary = drive_random(&mut client, houses, spec, args.steps, args.seed).await?;
+    let summary = match &args.ipc {
+        Some(name) => {
+            let mut client = IpcEnvClient::connect(name).map_err(|e| anyhow::anyhow!("--ipc {name}: {e}"))?;
+            drive_random(&mut client, houses, spec, args.steps, args.seed).await?
+        }
+        None => {
+            let mut client = GrpcEnvClient::connect(&args.addr).await?;
+            drive_random(&mut client, houses, spec, args.steps, args.seed).await?
+        }
+    };
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }

@@ -5,8 +5,14 @@
 //! scene's bucket grid (DDA) and collects the boxes it crosses until the first floor-to-ceiling box
 //! (a wall), which hides everything behind it. Each collected box covers one contiguous run of
 //! rows in the column (its front face, then its top or bottom face), which is depth-tested against
-//! a per-column row buffer that starts as floor and ceiling. Shading then fills each row from the
-//! winner: a face-dependent light, distance falloff and a procedural surface pattern.
+//! a per-column row buffer that starts as floor and ceiling. Shading then fills each run of rows
+//! from its winner: a face-dependent light, distance falloff and a procedural surface pattern.
+//!
+//! Speed comes from doing per column or per run whatever does not change per pixel: floor and
+//! ceiling depth and falloff are per row, the floor's room along a column comes from the cells the
+//! column ray walked (each cell whose room-grid neighbourhood holds one room answers for all the
+//! floor points in it), texture coordinates are linear in depth, and a pixel's colour is one
+//! multiply of packed channels.
 
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -14,7 +20,7 @@ use std::sync::Arc;
 use crate::category::{CLASS_CEILING, CLASS_FLOOR, CLASS_NONE, ClassId};
 use crate::house::{Material, Pattern};
 use crate::nav::State;
-use crate::scene::{ACCEL_CELL, NO_ROOM, Scene};
+use crate::scene::{ACCEL_CELL, NO_ROOM, ROOM_CELL, Scene};
 
 /// A pinhole camera at robot height that does not pitch.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -115,20 +121,29 @@ impl Frame {
     }
 
     fn fit(&mut self, width: usize, height: usize) {
-        if self.width != width || self.height != height {
+        let n = width * height;
+        if self.width != width
+            || self.height != height
+            || self.rgb.len() != n * 3
+            || self.depth.len() != n
+            || self.semantic.len() != n
+        {
             *self = Frame::new(width, height);
         }
     }
 }
 
-/// What a row of a column shows.
-const HIT_FLOOR: u32 = u32::MAX;
-const HIT_CEILING: u32 = u32::MAX - 1;
-/// Face codes of a box hit.
-const FACE_X: u8 = 0;
-const FACE_Y: u8 = 1;
-const FACE_TOP: u8 = 2;
-const FACE_BOTTOM: u8 = 3;
+/// What a row of a column shows: floor, ceiling, or `box index << 2 | face`.
+const KEY_FLOOR: u32 = u32::MAX;
+const KEY_CEILING: u32 = u32::MAX - 1;
+/// Face codes of a box hit (the low two bits of a key).
+const FACE_X: u32 = 0;
+const FACE_Y: u32 = 1;
+const FACE_TOP: u32 = 2;
+const FACE_BOTTOM: u32 = 3;
+
+/// A cell of the column ray whose room-grid neighbourhood holds more than one room.
+const MIXED: u16 = u16::MAX;
 
 /// A box the column ray crosses: entry and exit depth and the entry face.
 #[derive(Clone, Copy)]
@@ -136,7 +151,7 @@ struct Crossing {
     index: u32,
     t_in: f32,
     t_out: f32,
-    face: u8,
+    face: u32,
 }
 
 #[derive(Default)]
@@ -146,13 +161,59 @@ struct Scratch {
     /// is tested once per column.
     stamp: Vec<u32>,
     column: u32,
+    /// The cells the column ray walked: the depth at which it leaves each, and the cell's room
+    /// (`MIXED` when a per-point lookup is needed). The last entry is a sentinel at infinity.
+    seg_t: Vec<f32>,
+    seg_room: Vec<u16>,
     depth: Vec<f32>,
-    hit: Vec<u32>,
-    face: Vec<u8>,
+    key: Vec<u32>,
 }
 
 thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// A material prepared for shading.
+#[derive(Clone, Copy, Debug)]
+struct Paint {
+    /// The colour's channels in 16-bit lanes, so that one multiply scales all three.
+    lanes: u64,
+    /// Pattern texture (0 for plain).
+    tex: u8,
+    /// Texels per metre.
+    k: f32,
+}
+
+impl Paint {
+    fn of(m: &Material) -> Paint {
+        let [r, g, b] = m.color;
+        let tex = match m.pattern {
+            Pattern::Plain => 0,
+            Pattern::Stripes => 1,
+            Pattern::Checker => 2,
+            Pattern::Noise => 3,
+            Pattern::Planks => 4,
+        };
+        Paint { lanes: u64::from(r) | u64::from(g) << 16 | u64::from(b) << 32, tex, k: (TEX / 2) as f32 / m.scale }
+    }
+
+    /// The colour at brightness `k8` (0..=256 for 0..=1).
+    #[inline(always)]
+    fn rgb(&self, k8: u32) -> [u8; 3] {
+        let p = self.lanes * u64::from(k8);
+        [(p >> 8) as u8, (p >> 24) as u8, (p >> 40) as u8]
+    }
+}
+
+/// Per box: what the column rays and the shading need, packed.
+#[derive(Clone, Copy, Debug)]
+struct BoxInfo {
+    z0: f32,
+    z1: f32,
+    full: bool,
+    room_faced: bool,
+    class: ClassId,
+    paint: Paint,
 }
 
 /// Renders views of one scene with one camera.
@@ -163,22 +224,63 @@ pub struct Renderer {
     focal: f32,
     /// Per column: the ray's right offset per unit of forward depth.
     col_x: Vec<f32>,
-    /// Per row: the ray's downward slope per unit of forward depth.
+    /// Per row: the ray's downward slope per unit of forward depth, and its inverse.
     row_y: Vec<f32>,
+    inv_row_y: Vec<f32>,
     /// Per row: the depth of the floor (rows below the horizon) or the ceiling (above it).
     plane_depth: Vec<f32>,
-    /// Per row: the light falloff at `plane_depth`.
-    plane_falloff: Vec<f32>,
+    /// Per row: the brightness (0..=256) of the floor or ceiling at `plane_depth`.
+    plane_bright: Vec<u32>,
+    /// Per row: floor or ceiling.
+    plane_key: Vec<u32>,
+    /// Per row: the ceiling's colour there.
+    ceiling_rgb: Vec<[u8; 3]>,
     /// Per box: its footprint (min x, min y, max x, max y), packed for the column rays.
     footprints: Vec<[f32; 4]>,
-    /// Per box: whether it reaches from floor to ceiling.
-    full: Vec<bool>,
-    /// Per row: floor or ceiling.
-    plane_hit: Vec<u32>,
+    boxes: Vec<BoxInfo>,
+    /// Per room: floor and wall paint.
+    floor_paint: Vec<Paint>,
+    wall_paint: Vec<Paint>,
+    /// Per accel cell: the room of every room-grid cell in it and around it, or `MIXED`.
+    cell_room: Vec<u16>,
 }
 
 const NEAR: f32 = 0.02;
 const FAR: f32 = 1.0e4;
+
+/// The output of one view, column by column: `n` pixels in each buffer.
+struct Out<'a> {
+    rgb: &'a mut [u8],
+    depth: &'a mut [f32],
+    semantic: &'a mut [u8],
+}
+
+impl<'a> Out<'a> {
+    /// The buffers of a frame of `n` pixels; `None` if they do not have that size.
+    fn new(frame: &'a mut Frame, n: usize) -> Option<Out<'a>> {
+        (frame.rgb.len() == n * 3 && frame.depth.len() == n && frame.semantic.len() == n).then_some(Out {
+            rgb: &mut frame.rgb,
+            depth: &mut frame.depth,
+            semantic: &mut frame.semantic,
+        })
+    }
+
+    /// Writes pixel `p`.
+    ///
+    /// # Safety
+    /// `p` must be less than the `n` the buffers were made for. (Unchecked writes take an eighth
+    /// off the cost of a frame.)
+    #[inline(always)]
+    unsafe fn put(&mut self, p: usize, t: f32, class: ClassId, rgb: [u8; 3]) {
+        debug_assert!(p < self.semantic.len());
+        // SAFETY: p < n by the caller's contract, and the buffers hold n, n and 3n entries
+        unsafe {
+            *self.depth.get_unchecked_mut(p) = t;
+            *self.semantic.get_unchecked_mut(p) = class;
+            self.rgb.get_unchecked_mut(p * 3..p * 3 + 3).copy_from_slice(&rgb);
+        }
+    }
+}
 
 impl Renderer {
     /// A renderer for a scene and camera (see `Camera::validate` for the supported range).
@@ -187,6 +289,7 @@ impl Renderer {
         let (w, h) = (camera.width as f32, camera.height as f32);
         let col_x = (0..camera.width).map(|c| (c as f32 + 0.5 - w / 2.0) / focal).collect();
         let row_y: Vec<f32> = (0..camera.height).map(|r| (r as f32 + 0.5 - h / 2.0) / focal).collect();
+        let inv_row_y = row_y.iter().map(|&y| 1.0 / y).collect();
         let eye = camera.eye_height;
         let ceil = scene.wall_height - eye;
         let plane_depth: Vec<f32> = row_y
@@ -201,11 +304,47 @@ impl Renderer {
                 }
             })
             .collect();
-        let plane_falloff = plane_depth.iter().map(|&t: &f32| 1.0 / (1.0 + FALLOFF * t)).collect();
+        let plane_key: Vec<u32> = row_y.iter().map(|&y| if y > 0.0 { KEY_FLOOR } else { KEY_CEILING }).collect();
+        let plane_bright: Vec<u32> = plane_depth
+            .iter()
+            .zip(&plane_key)
+            .map(|(&t, &key)| fx((if key == KEY_FLOOR { 0.92 } else { 0.8 }) / (1.0 + FALLOFF * t)))
+            .collect();
+        let ceiling = Paint::of(&scene.ceiling);
+        let ceiling_rgb = plane_bright.iter().map(|&k| ceiling.rgb(k)).collect();
         let footprints = scene.boxes.iter().map(|b| [b.min[0], b.min[1], b.max[0], b.max[1]]).collect();
-        let full = scene.boxes.iter().map(|b| b.full_height(scene.wall_height)).collect();
-        let plane_hit = row_y.iter().map(|&y| if y > 0.0 { HIT_FLOOR } else { HIT_CEILING }).collect();
-        Renderer { scene, camera, focal, col_x, row_y, plane_depth, plane_falloff, footprints, full, plane_hit }
+        let boxes = scene
+            .boxes
+            .iter()
+            .map(|b| BoxInfo {
+                z0: b.min[2],
+                z1: b.max[2],
+                full: b.full_height(scene.wall_height),
+                room_faced: b.room_faced,
+                class: b.class,
+                paint: Paint::of(&b.material),
+            })
+            .collect();
+        let floor_paint = scene.floors.iter().map(Paint::of).collect();
+        let wall_paint = scene.walls.iter().map(Paint::of).collect();
+        let cell_room = cell_rooms(&scene);
+        Renderer {
+            scene,
+            camera,
+            focal,
+            col_x,
+            row_y,
+            inv_row_y,
+            plane_depth,
+            plane_bright,
+            plane_key,
+            ceiling_rgb,
+            footprints,
+            boxes,
+            floor_paint,
+            wall_paint,
+            cell_room,
+        }
     }
 
     /// The camera.
@@ -223,12 +362,16 @@ impl Renderer {
         let (w, h) = (self.camera.width, self.camera.height);
         frame.fit(w, h);
         let (fwd, right) = pose.axes();
+        let tex = textures();
+        let Some(mut out) = Out::new(frame, w * h) else {
+            return;
+        };
         SCRATCH.with(|s| {
             let s = &mut *s.borrow_mut();
             for c in 0..w {
                 let dir = [fwd[0] + self.col_x[c] * right[0], fwd[1] + self.col_x[c] * right[1]];
                 self.trace_column(pose, dir, s);
-                self.shade_column(pose, dir, c, s, frame);
+                self.shade_column(pose, dir, c, s, tex, &mut out);
             }
         });
     }
@@ -236,16 +379,48 @@ impl Renderer {
     /// Renders only the class ids of one view (`width * height` bytes, row-major).
     pub fn render_semantic(&self, pose: Pose, out: &mut [u8]) {
         let (w, h) = (self.camera.width, self.camera.height);
+        if out.len() < w * h {
+            // a short buffer gets the first pixels
+            let mut full = vec![0; w * h];
+            self.render_semantic(pose, &mut full);
+            out.copy_from_slice(&full[..out.len()]);
+            return;
+        }
+        let out = &mut out[..w * h];
         let (fwd, right) = pose.axes();
         SCRATCH.with(|s| {
             let s = &mut *s.borrow_mut();
             for c in 0..w {
                 let dir = [fwd[0] + self.col_x[c] * right[0], fwd[1] + self.col_x[c] * right[1]];
                 self.trace_column(pose, dir, s);
-                for r in 0..h {
-                    if let Some(px) = out.get_mut(r * w + c) {
-                        *px = self.class_of(pose, dir, s.hit[r], s.depth[r]);
+                let mut r = 0;
+                while r < h {
+                    let key = s.key[r];
+                    let end = run_end(&s.key, r);
+                    match key {
+                        KEY_FLOOR | KEY_CEILING => {
+                            let class = if key == KEY_FLOOR { CLASS_FLOOR } else { CLASS_CEILING };
+                            let mut j = 0;
+                            let mut visit = |row: usize| {
+                                let t = self.plane_depth[row];
+                                let room = self.plane_room(pose, dir, t, &s.seg_t, &s.seg_room, &mut j);
+                                out[row * w + c] = if room == NO_ROOM { CLASS_NONE } else { class };
+                            };
+                            // depth grows downwards from the horizon (floor) and upwards to it (ceiling)
+                            if key == KEY_FLOOR {
+                                (r..end).rev().for_each(&mut visit);
+                            } else {
+                                (r..end).for_each(&mut visit);
+                            }
+                        }
+                        _ => {
+                            let class = self.boxes[(key >> 2) as usize].class;
+                            for row in r..end {
+                                out[row * w + c] = class;
+                            }
+                        }
                     }
+                    r = end;
                 }
             }
         });
@@ -254,20 +429,22 @@ impl Renderer {
     /// The number of pixels of a class in one view (the size of an attention mask).
     pub fn count_class(&self, pose: Pose, class: ClassId) -> u32 {
         let (fwd, right) = pose.axes();
-        let boxes = &self.scene.boxes;
         SCRATCH.with(|s| {
             let s = &mut *s.borrow_mut();
             let mut n = 0;
             for c in 0..self.camera.width {
                 let dir = [fwd[0] + self.col_x[c] * right[0], fwd[1] + self.col_x[c] * right[1]];
                 // a column without a box of the class cannot contribute
-                self.collect_crossings(pose, dir, s);
-                if !s.crossings.iter().any(|x| boxes[x.index as usize].class == class) {
+                self.collect_crossings(pose, dir, s, false);
+                if !s.crossings.iter().any(|x| self.boxes[x.index as usize].class == class) {
                     continue;
                 }
                 self.fill_rows(s);
-                n +=
-                    s.hit.iter().filter(|&&hit| hit < HIT_CEILING && boxes[hit as usize].class == class).count() as u32;
+                n += s
+                    .key
+                    .iter()
+                    .filter(|&&key| key < KEY_CEILING && self.boxes[(key >> 2) as usize].class == class)
+                    .count() as u32;
             }
             n
         })
@@ -283,15 +460,17 @@ impl Renderer {
 
     /// Fills the scratch row buffers of one column.
     fn trace_column(&self, pose: Pose, dir: [f32; 2], s: &mut Scratch) {
-        self.collect_crossings(pose, dir, s);
+        self.collect_crossings(pose, dir, s, true);
         self.fill_rows(s);
     }
 
     /// Walks the bucket grid along the column ray and records every box it crosses in front of the
-    /// first full-height box, sorted by entry depth.
-    fn collect_crossings(&self, pose: Pose, dir: [f32; 2], s: &mut Scratch) {
+    /// first full-height box, sorted by entry depth, and the rooms of the cells it walks.
+    fn collect_crossings(&self, pose: Pose, dir: [f32; 2], s: &mut Scratch, rooms: bool) {
         let scene = &*self.scene;
         s.crossings.clear();
+        s.seg_t.clear();
+        s.seg_room.clear();
         if s.stamp.len() < scene.boxes.len() {
             s.stamp.resize(scene.boxes.len(), 0);
         }
@@ -323,7 +502,13 @@ impl Renderer {
                 break;
             }
             let inside = gx >= 0 && gy >= 0 && gx < nx && gy < ny;
+            let t_exit = t_max_x.min(t_max_y);
             if inside {
+                let cell = gy as usize * scene.accel_nx + gx as usize;
+                if rooms {
+                    s.seg_t.push(t_exit);
+                    s.seg_room.push(self.cell_room.get(cell).copied().unwrap_or(MIXED));
+                }
                 for &bi in scene.accel_cell(gx as usize, gy as usize) {
                     let seen = &mut s.stamp[bi as usize];
                     if *seen == column {
@@ -343,7 +528,7 @@ impl Renderer {
                     if t_out <= NEAR.max(t_in) || t_in >= t_wall {
                         continue;
                     }
-                    if t_in > NEAR && self.full[bi as usize] {
+                    if t_in > NEAR && self.boxes[bi as usize].full {
                         t_wall = t_wall.min(t_in);
                     }
                     s.crossings.push(Crossing { index: bi, t_in, t_out, face });
@@ -354,6 +539,9 @@ impl Renderer {
                 || (step_y < 0 && gy < 0)
             {
                 break;
+            } else if rooms {
+                s.seg_t.push(t_exit);
+                s.seg_room.push(MIXED);
             }
             if t_max_x < t_max_y {
                 t_enter = t_max_x;
@@ -365,8 +553,21 @@ impl Renderer {
                 gy += step_y;
             }
         }
-        s.crossings.retain(|x| x.t_in <= t_wall);
-        s.crossings.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in).then(a.index.cmp(&b.index)));
+        s.seg_t.push(f32::INFINITY);
+        s.seg_room.push(MIXED);
+        // few crossings per column: an insertion sort beats the general sort
+        let xs = &mut s.crossings[..];
+        for i in 1..xs.len() {
+            let x = xs[i];
+            let mut j = i;
+            while j > 0 && (xs[j - 1].t_in, xs[j - 1].index) > (x.t_in, x.index) {
+                xs[j] = xs[j - 1];
+                j -= 1;
+            }
+            xs[j] = x;
+        }
+        let n = xs.partition_point(|x| x.t_in <= t_wall);
+        s.crossings.truncate(n);
     }
 
     /// Depth-tests the collected boxes against floor and ceiling, row by row.
@@ -377,18 +578,16 @@ impl Renderer {
         let half = h as f32 / 2.0 - 0.5;
         s.depth.clear();
         s.depth.extend_from_slice(&self.plane_depth);
-        s.hit.clear();
-        s.hit.extend_from_slice(&self.plane_hit);
-        s.face.clear();
-        s.face.resize(h, FACE_TOP);
-        let boxes = &self.scene.boxes;
+        s.key.clear();
+        s.key.extend_from_slice(&self.plane_key);
         let last = h as i32 - 1;
         let row_lo = |y: f32| (-ifloor(-(y * f + half))).max(0);
         let row_hi = |y: f32| ifloor(y * f + half).min(last);
         for x in &s.crossings {
-            let b = &boxes[x.index as usize];
-            let (z0, z1) = (b.min[2], b.max[2]);
+            let b = &self.boxes[x.index as usize];
+            let (z0, z1) = (b.z0, b.z1);
             let t_near = x.t_in.max(NEAR);
+            let base = x.index << 2;
             // the top face seen from above, or the bottom face from below, between entry and exit
             let (dz, r0, r1, face) = if eye > z1 {
                 let dz = eye - z1;
@@ -399,13 +598,15 @@ impl Renderer {
             } else {
                 (0.0, 1, 0, FACE_TOP)
             };
-            for r in r0..=r1 {
-                let r = r as usize;
-                let t = dz / self.row_y[r];
-                if t < s.depth[r] {
-                    s.depth[r] = t;
-                    s.hit[r] = x.index;
-                    s.face[r] = face;
+            if r0 <= r1 {
+                let (r0, r1) = (r0 as usize, r1 as usize + 1);
+                let key = base | face;
+                for ((d, k), &iy) in s.depth[r0..r1].iter_mut().zip(&mut s.key[r0..r1]).zip(&self.inv_row_y[r0..r1]) {
+                    let t = dz * iy;
+                    if t < *d {
+                        *d = t;
+                        *k = key;
+                    }
                 }
             }
             // the front face: rows whose ray is inside [z0, z1] at the entry depth
@@ -413,12 +614,11 @@ impl Renderer {
                 let r0 = row_lo((eye - z1) / x.t_in) as usize;
                 let r1 = (row_hi((eye - z0) / x.t_in) + 1).max(0) as usize;
                 if r0 < r1 {
-                    for ((d, hit), face) in s.depth[r0..r1].iter_mut().zip(&mut s.hit[r0..r1]).zip(&mut s.face[r0..r1])
-                    {
+                    let key = base | x.face;
+                    for (d, k) in s.depth[r0..r1].iter_mut().zip(&mut s.key[r0..r1]) {
                         if x.t_in < *d {
                             *d = x.t_in;
-                            *hit = x.index;
-                            *face = x.face;
+                            *k = key;
                         }
                     }
                 }
@@ -426,94 +626,129 @@ impl Renderer {
         }
     }
 
-    #[inline]
-    fn class_of(&self, pose: Pose, dir: [f32; 2], hit: u32, t: f32) -> ClassId {
-        match hit {
-            HIT_FLOOR | HIT_CEILING => {
-                let room = self.scene.room_index(pose.x + t * dir[0], pose.y + t * dir[1]);
-                if room == NO_ROOM {
-                    CLASS_NONE
-                } else if hit == HIT_FLOOR {
-                    CLASS_FLOOR
-                } else {
-                    CLASS_CEILING
-                }
-            }
-            i => self.scene.boxes[i as usize].class,
+    /// The room under the floor or ceiling point at depth `t` of the traced column; `j` is the
+    /// walked cell to start from, and moves forward (calls come in order of increasing depth).
+    #[inline(always)]
+    fn plane_room(&self, pose: Pose, dir: [f32; 2], t: f32, seg_t: &[f32], seg_room: &[u16], j: &mut usize) -> u8 {
+        while seg_t.get(*j).is_some_and(|&e| t > e) {
+            *j += 1;
+        }
+        match seg_room.get(*j) {
+            Some(&room) if room != MIXED => room as u8,
+            _ => self.scene.room_index(pose.x + t * dir[0], pose.y + t * dir[1]),
         }
     }
 
-    fn shade_column(&self, pose: Pose, dir: [f32; 2], c: usize, s: &Scratch, frame: &mut Frame) {
+    fn shade_column(&self, pose: Pose, dir: [f32; 2], c: usize, s: &Scratch, tex: &Textures, out: &mut Out) {
         let scene = &*self.scene;
         let (w, h) = (self.camera.width, self.camera.height);
         let eye = self.camera.eye_height;
-        let tex = textures();
+        let (plane_depth, plane_bright, ceiling_rgb) =
+            (&self.plane_depth[..], &self.plane_bright[..], &self.ceiling_rgb[..]);
+        let (seg_t, seg_room) = (&s.seg_t[..], &s.seg_room[..]);
+        // the pixel writes below rely on these (rows come from runs of `s.key`)
+        if c >= w || s.key.len() != h {
+            return;
+        }
         let mut r = 0;
         while r < h {
-            let hit = s.hit[r];
-            let face = s.face[r];
-            let mut end = r + 1;
-            while end < h && s.hit[end] == hit && s.face[end] == face {
-                end += 1;
-            }
-            match hit {
-                HIT_FLOOR => {
-                    for row in r..end {
-                        let t = s.depth[row];
-                        let (px, py) = (pose.x + t * dir[0], pose.y + t * dir[1]);
-                        let room = scene.room_index(px, py);
+            let key = s.key[r];
+            let end = run_end(&s.key, r);
+            match key {
+                KEY_FLOOR => {
+                    let mut cur = u16::MAX;
+                    let mut paint = Paint { lanes: 0, tex: 0, k: 0.0 };
+                    let (mut ax, mut bx, mut ay, mut by) = (0.0, 0.0, 0.0, 0.0);
+                    let mut j = 0;
+                    // nearest (bottom) row first, so that the walked cells are visited in order
+                    for row in (r..end).rev() {
+                        let t = plane_depth[row];
+                        let room = self.plane_room(pose, dir, t, seg_t, seg_room, &mut j);
                         let p = row * w + c;
                         if room == NO_ROOM {
-                            put(frame, p, t, CLASS_NONE, [0, 0, 0], 0);
+                            // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                            unsafe { out.put(p, t, CLASS_NONE, [0, 0, 0]) };
+                            continue;
+                        }
+                        if u16::from(room) != cur {
+                            cur = u16::from(room);
+                            paint = self.floor_paint.get(usize::from(room)).copied().unwrap_or(paint);
+                            (ax, bx) = (pose.x * paint.k, dir[0] * paint.k);
+                            (ay, by) = (pose.y * paint.k, dir[1] * paint.k);
+                        }
+                        let k = if paint.tex == 0 {
+                            plane_bright[row]
                         } else {
-                            let m = &scene.floors[usize::from(room)];
-                            let k = fx(0.92 * self.plane_falloff[row]) * tex.factor(m, px, py);
-                            put(frame, p, t, CLASS_FLOOR, m.color, k);
+                            (plane_bright[row] * tex.texel(paint.tex, ax + t * bx, ay + t * by)) >> 8
+                        };
+                        // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                        unsafe { out.put(p, t, CLASS_FLOOR, paint.rgb(k)) };
+                    }
+                }
+                KEY_CEILING => {
+                    let mut j = 0;
+                    for row in r..end {
+                        let t = plane_depth[row];
+                        let room = self.plane_room(pose, dir, t, seg_t, seg_room, &mut j);
+                        let p = row * w + c;
+                        if room == NO_ROOM {
+                            // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                            unsafe { out.put(p, t, CLASS_NONE, [0, 0, 0]) };
+                        } else {
+                            // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                            unsafe { out.put(p, t, CLASS_CEILING, ceiling_rgb[row]) };
                         }
                     }
                 }
-                HIT_CEILING => {
-                    let m = &scene.ceiling;
-                    for row in r..end {
-                        let t = s.depth[row];
-                        let room = scene.room_index(pose.x + t * dir[0], pose.y + t * dir[1]);
-                        let (class, k) = if room == NO_ROOM {
-                            (CLASS_NONE, 0)
-                        } else {
-                            (CLASS_CEILING, fx(0.8 * self.plane_falloff[row]) << 8)
-                        };
-                        put(frame, row * w + c, t, class, m.color, k);
-                    }
-                }
-                i => {
-                    let b = &scene.boxes[i as usize];
+                _ => {
+                    let b = &self.boxes[(key >> 2) as usize];
+                    let face = key & 3;
                     let t0 = s.depth[r];
                     let (px, py) = (pose.x + t0 * dir[0], pose.y + t0 * dir[1]);
-                    let m = if b.room_faced {
+                    let paint = if b.room_faced {
                         // a wall takes the paint of the room its face looks into
                         let back = 0.06;
                         let room = scene.room_index(px - back * dir[0], py - back * dir[1]);
-                        scene.walls.get(usize::from(room)).unwrap_or(&b.material)
+                        self.wall_paint.get(usize::from(room)).copied().unwrap_or(b.paint)
                     } else {
-                        &b.material
+                        b.paint
                     };
+                    let class = b.class;
                     match face {
                         FACE_X | FACE_Y => {
                             // a vertical face: one depth and one u for the whole run
                             let (u, light) = if face == FACE_X { (py, 0.86) } else { (px, 0.72) };
-                            let k = fx(light / (1.0 + FALLOFF * t0));
-                            for row in r..end {
-                                let v = eye - self.row_y[row] * t0;
-                                put(frame, row * w + c, t0, b.class, m.color, k * tex.factor(m, u + 0.37 * v, v));
+                            let kb = fx(light / (1.0 + FALLOFF * t0));
+                            if paint.tex == 0 {
+                                let rgb = paint.rgb(kb);
+                                for row in r..end {
+                                    // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                                    unsafe { out.put(row * w + c, t0, class, rgb) };
+                                }
+                            } else {
+                                let (vk0, dvk) = (eye * paint.k, t0 * paint.k);
+                                let uk = u * paint.k;
+                                for row in r..end {
+                                    let vk = vk0 - self.row_y[row] * dvk;
+                                    let k = (kb * tex.texel(paint.tex, uk + 0.37 * vk, vk)) >> 8;
+                                    // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                                    unsafe { out.put(row * w + c, t0, class, paint.rgb(k)) };
+                                }
                             }
                         }
                         _ => {
                             let light = if face == FACE_TOP { 1.0 } else { 0.55 };
-                            for row in r..end {
-                                let t = s.depth[row];
-                                let (px, py) = (pose.x + t * dir[0], pose.y + t * dir[1]);
-                                let k = fx(light / (1.0 + FALLOFF * t)) * tex.factor(m, px, py);
-                                put(frame, row * w + c, t, b.class, m.color, k);
+                            let (ax, bx) = (pose.x * paint.k, dir[0] * paint.k);
+                            let (ay, by) = (pose.y * paint.k, dir[1] * paint.k);
+                            for (row, &t) in s.depth[r..end].iter().enumerate() {
+                                let kb = fx(light / (1.0 + FALLOFF * t));
+                                let k = if paint.tex == 0 {
+                                    kb
+                                } else {
+                                    (kb * tex.texel(paint.tex, ax + t * bx, ay + t * by)) >> 8
+                                };
+                                // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
+                                unsafe { out.put((r + row) * w + c, t, class, paint.rgb(k)) };
                             }
                         }
                     }
@@ -524,21 +759,43 @@ impl Renderer {
     }
 }
 
+/// The end of the run of equal keys that starts at row `r`.
+#[inline(always)]
+fn run_end(keys: &[u32], r: usize) -> usize {
+    let key = keys[r];
+    r + 1 + keys[r + 1..].iter().take_while(|&&k| k == key).count()
+}
+
+/// Per accel cell: the room index shared by every room-grid cell in the cell and in a ring of one
+/// room cell around it (so that a point anywhere in the cell, give or take rounding, has that
+/// room), or `MIXED`. Room cells outside the grid count as `NO_ROOM`, as `Scene::room_index` says.
+fn cell_rooms(scene: &Scene) -> Vec<u16> {
+    let ratio = ACCEL_CELL / ROOM_CELL;
+    let n = ratio.round() as i64;
+    let mut out = vec![MIXED; scene.accel_nx * scene.accel_ny];
+    if (ratio - n as f32).abs() > 1e-4 || n < 1 {
+        return out;
+    }
+    let room_at = |gx: i64, gy: i64| -> u8 {
+        if gx < 0 || gy < 0 || gx >= scene.room_nx as i64 || gy >= scene.room_ny as i64 {
+            NO_ROOM
+        } else {
+            scene.room_grid.get(gy as usize * scene.room_nx + gx as usize).copied().unwrap_or(NO_ROOM)
+        }
+    };
+    for (i, cell) in out.iter_mut().enumerate() {
+        let (ax, ay) = ((i % scene.accel_nx) as i64, (i / scene.accel_nx) as i64);
+        let first = room_at(ax * n, ay * n);
+        let uniform = (ay * n - 1..=ay * n + n).all(|gy| (ax * n - 1..=ax * n + n).all(|gx| room_at(gx, gy) == first));
+        if uniform {
+            *cell = u16::from(first);
+        }
+    }
+    out
+}
+
 /// Distance falloff of the light, so that depth reads in the image.
 const FALLOFF: f32 = 0.045;
-
-/// Writes one pixel; `k` is the brightness in 1/65536 units (light x falloff x pattern).
-#[inline(always)]
-fn put(frame: &mut Frame, p: usize, t: f32, class: ClassId, color: [u8; 3], k: u32) {
-    frame.depth[p] = t;
-    frame.semantic[p] = class;
-    let o = p * 3;
-    if let Some(px) = frame.rgb.get_mut(o..o + 3) {
-        px[0] = ((u32::from(color[0]) * k) >> 16) as u8;
-        px[1] = ((u32::from(color[1]) * k) >> 16) as u8;
-        px[2] = ((u32::from(color[2]) * k) >> 16) as u8;
-    }
-}
 
 /// A brightness in [0, 1] as 1/256 units.
 #[inline(always)]
@@ -551,18 +808,18 @@ const TEX: usize = 64;
 
 /// Brightness textures of the patterns, built once.
 struct Textures {
-    /// One `TEX * TEX` brightness map (0..=255 for factors 0..=1) per pattern.
-    maps: [Vec<u8>; 5],
+    /// One `TEX * TEX` map per pattern (plain first) of brightness factors 1..=256 (1/256 units).
+    maps: Vec<[u16; TEX * TEX]>,
 }
 
 impl Textures {
     fn build() -> Textures {
-        let mk = |f: &dyn Fn(usize, usize) -> f32| -> Vec<u8> {
-            (0..TEX * TEX).map(|i| (f(i % TEX, i / TEX).clamp(0.0, 1.0) * 255.0) as u8).collect()
+        let mk = |f: &dyn Fn(usize, usize) -> f32| -> [u16; TEX * TEX] {
+            std::array::from_fn(|i| u16::from((f(i % TEX, i / TEX).clamp(0.0, 1.0) * 255.0) as u8) + 1)
         };
         let half = TEX / 2;
         Textures {
-            maps: [
+            maps: vec![
                 mk(&|_, _| 1.0),
                 mk(&|x, _| if x < half { 1.0 } else { 0.84 }),
                 mk(&|x, y| if (x < half) == (y < half) { 1.0 } else { 0.78 }),
@@ -581,22 +838,21 @@ impl Textures {
         }
     }
 
-    /// The brightness factor (1/256 units) of a material at surface coordinates (u, v) in metres.
+    /// The brightness factor (1/256 units) of pattern `tex` at texel coordinates (x, y).
     #[inline(always)]
-    fn factor(&self, m: &Material, u: f32, v: f32) -> u32 {
-        let map = match m.pattern {
-            Pattern::Plain => return 256,
-            Pattern::Stripes => &self.maps[1],
-            Pattern::Checker => &self.maps[2],
-            Pattern::Noise => &self.maps[3],
-            Pattern::Planks => &self.maps[4],
-        };
-        let k = (TEX / 2) as f32 / m.scale;
-        // surface coordinates are (nearly) non-negative inside a house: truncation is the floor
-        let x = ((u * k) as i32 as usize) & (TEX - 1);
-        let y = ((v * k) as i32 as usize) & (TEX - 1);
-        u32::from(map[y * TEX + x]) + 1
+    fn texel(&self, tex: u8, x: f32, y: f32) -> u32 {
+        self.maps.get(usize::from(tex)).map_or(256, |m| u32::from(m[texel_index(x, y)]))
     }
+}
+
+/// The index in a texture of the texel at (x, y), wrapping: adding 1.5 * 2^23 leaves the nearest
+/// integer in the low mantissa bits (exact for |x| < 2^22), which costs less than a conversion.
+#[inline(always)]
+fn texel_index(x: f32, y: f32) -> usize {
+    const MAGIC: f32 = 12_582_912.0;
+    let x = (x + MAGIC).to_bits() as usize & (TEX - 1);
+    let y = (y + MAGIC).to_bits() as usize & (TEX - 1);
+    y * TEX + x
 }
 
 fn textures() -> &'static Textures {
@@ -622,7 +878,7 @@ fn hash2(a: i32, b: i32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::category::{CLASS_WALL, Category};
+    use crate::category::{CLASS_DOOR, CLASS_WALL, Category};
     use crate::house::{House, Object, Room, RoomType, Wall};
 
     fn mat() -> Material {
@@ -771,5 +1027,125 @@ mod tests {
         assert!(!f.semantic.contains(&CLASS_NONE));
         assert!(Camera { width: 0, ..cam }.validate().is_err());
         assert!(Camera { hfov_deg: 180.0, ..cam }.validate().is_err());
+    }
+
+    /// A brute-force per-pixel 3-D ray caster: every box, the floor and the ceiling, nearest hit.
+    fn reference(scene: &Scene, cam: &Camera, pose: Pose) -> (Vec<f32>, Vec<u8>) {
+        let foc = cam.focal();
+        let (fwd, right) = pose.axes();
+        let (w, h) = (cam.width, cam.height);
+        let eye = cam.eye_height;
+        let mut depth = vec![0.0; w * h];
+        let mut class = vec![0; w * h];
+        for row in 0..h {
+            let y = (row as f32 + 0.5 - h as f32 / 2.0) / foc;
+            for col in 0..w {
+                let x = (col as f32 + 0.5 - w as f32 / 2.0) / foc;
+                let d = [fwd[0] + x * right[0], fwd[1] + x * right[1]];
+                let (mut best, mut best_class) = (FAR, CLASS_NONE);
+                let plane = if y > 0.0 {
+                    Some((eye / y, CLASS_FLOOR))
+                } else if y < 0.0 {
+                    Some(((scene.wall_height - eye) / -y, CLASS_CEILING))
+                } else {
+                    None
+                };
+                if let Some((t, c)) = plane {
+                    best = t;
+                    let room = scene.room_index(pose.x + t * d[0], pose.y + t * d[1]);
+                    best_class = if room == NO_ROOM { CLASS_NONE } else { c };
+                }
+                for b in &scene.boxes {
+                    let mut t_in = f32::NEG_INFINITY;
+                    let mut t_out = f32::INFINITY;
+                    let mut miss = false;
+                    for (o, dd, lo, hi) in [
+                        (pose.x, d[0], b.min[0], b.max[0]),
+                        (pose.y, d[1], b.min[1], b.max[1]),
+                        (eye, -y, b.min[2], b.max[2]),
+                    ] {
+                        if dd == 0.0 {
+                            miss |= o < lo || o > hi;
+                        } else {
+                            let (a, c) = ((lo - o) / dd, (hi - o) / dd);
+                            t_in = t_in.max(a.min(c));
+                            t_out = t_out.min(a.max(c));
+                        }
+                    }
+                    if !miss && t_in < t_out && t_in > NEAR && t_in < best {
+                        best = t_in;
+                        best_class = b.class;
+                    }
+                }
+                depth[row * w + col] = best;
+                class[row * w + col] = best_class;
+            }
+        }
+        (depth, class)
+    }
+
+    #[test]
+    fn the_column_renderer_agrees_with_a_per_pixel_ray_caster() {
+        use crate::episode::World;
+        use rand::{Rng, SeedableRng};
+        use rand_chacha::ChaCha8Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut pixels, mut class_diff, mut depth_diff) = (0usize, 0usize, 0usize);
+        for seed in 0..4 {
+            let world = World::new(crate::procgen::generate(seed)).unwrap();
+            let free: Vec<State> = world.nav().free_states().collect();
+            for cam in [Camera::default(), Camera { width: 41, height: 23, hfov_deg: 75.0, eye_height: 1.1 }] {
+                let r = Renderer::new(world.scene().clone(), cam);
+                let mut f = Frame::new(1, 1);
+                for k in 0..40 {
+                    let s = free[rng.random_range(0..free.len())];
+                    let mut pose = Pose::from(s);
+                    if k % 2 == 1 {
+                        pose.yaw = rng.random_range(0.0..std::f32::consts::TAU);
+                    }
+                    r.render(pose, &mut f);
+                    let (depth, class) = reference(world.scene(), &cam, pose);
+                    for p in 0..depth.len() {
+                        pixels += 1;
+                        class_diff += usize::from(f.semantic[p] != class[p]);
+                        depth_diff += usize::from((f.depth[p] - depth[p]).abs() > 1e-4 * depth[p].max(1.0));
+                    }
+                }
+            }
+        }
+        assert!(pixels > 100_000);
+        // only pixels whose ray grazes an edge shared by two boxes may disagree
+        assert!(class_diff * 10_000 <= pixels, "{class_diff} of {pixels} pixels differ in class");
+        assert!(depth_diff * 10_000 <= pixels, "{depth_diff} of {pixels} pixels differ in depth");
+        eprintln!("class differs at {class_diff}, depth at {depth_diff} of {pixels} pixels");
+    }
+
+    #[test]
+    fn semantics_and_counts_agree_with_full_frames_in_generated_houses() {
+        use crate::episode::World;
+        let world = World::new(crate::procgen::generate(5)).unwrap();
+        let r = Renderer::new(world.scene().clone(), Camera::default());
+        let mut f = Frame::new(64, 64);
+        let mut sem = vec![0; 64 * 64];
+        let mut seen = 0;
+        for s in world.nav().free_states().step_by(37) {
+            let pose = Pose::from(s);
+            r.render(pose, &mut f);
+            r.render_semantic(pose, &mut sem);
+            assert_eq!(sem, f.semantic);
+            for class in [
+                CLASS_WALL,
+                Category::Bed.class_id(),
+                Category::Sofa.class_id(),
+                Category::DiningChair.class_id(),
+                CLASS_DOOR,
+            ] {
+                let n = f.semantic.iter().filter(|&&c| c == class).count() as u32;
+                assert_eq!(r.count_class(pose, class), n);
+                seen += usize::from(n > 0);
+            }
+            assert!(f.depth.iter().all(|d| d.is_finite() && *d > 0.0));
+        }
+        assert!(seen > 20);
     }
 }

@@ -1,6 +1,8 @@
 //! The gRPC EnvService end to end: a real server on 127.0.0.1:0 inside the test, driven through
 //! the Rust client (`GrpcEnvClient`, one Session stream) and through raw tonic clients.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -85,10 +87,11 @@ fn full_spec(width: usize, height: usize) -> ObsSpec {
     }
 }
 
-fn code(result: Result<impl std::fmt::Debug, ClientError>) -> (Code, String) {
+fn code<T>(result: Result<T, ClientError>) -> (Code, String) {
     match result {
         Err(ClientError::Status { code, message }) => (code, message),
-        other => panic!("expected a refusal with a status, got {other:?}"),
+        Err(other) => panic!("expected a refusal with a status, got {other}"),
+        Ok(_) => panic!("expected a refusal with a status, got a success"),
     }
 }
 
@@ -225,8 +228,11 @@ async fn bad_inputs_get_clear_statuses_and_change_nothing() {
     assert_eq!(c, Code::InvalidArgument);
     assert!(m.contains("house 0") && m.contains("JSON"), "{m}");
 
-    let (c, m) =
-        code(client.create(houses(&[3]), ObsSpec { width: 0, ..spec.clone() }, EpisodeConfig::default(), 3).await);
+    let (c, m) = code(
+        client
+            .create(houses(&[3]), ObsSpec { width: 4096, height: 4096, ..spec.clone() }, EpisodeConfig::default(), 3)
+            .await,
+    );
     assert_eq!(c, Code::InvalidArgument);
     assert!(m.contains("view size"), "{m}");
 
@@ -272,11 +278,42 @@ async fn oversized_requests_are_refused_and_the_server_keeps_serving() {
     // on a session: the stream ends with a status, and a new session works
     let mut client = server.client().await;
     let result = client.create(vec![HouseSource::Json(big)], ObsSpec::default(), EpisodeConfig::default(), 1).await;
-    assert!(result.is_err(), "an oversized session request must be refused");
+    let (c, m) = code(result);
+    assert!(matches!(c, Code::OutOfRange | Code::ResourceExhausted), "{c:?}: {m}");
     let mut fresh = server.client().await;
     let obs = fresh.create(houses(&[1]), ObsSpec::default(), EpisodeConfig::default(), 1).await.unwrap();
     assert_eq!(obs[0].rgb.len(), 4 * 64 * 64 * 3);
     assert_eq!(server.active().await, 1);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batches_whose_answer_exceeds_the_response_limit_are_refused_before_moving() {
+    // one 64x64 RGB observation is 48 KiB; the limit admits two per response, not three
+    let config = ServerConfig { max_response_bytes: 120 << 10, ..ServerConfig::default() };
+    let server = TestServer::start(config).await;
+    let mut client = server.client().await;
+    let spec = ObsSpec::default();
+    let (c, m) = code(client.create(houses(&[1, 2, 3]), spec.clone(), EpisodeConfig::default(), 1).await);
+    assert_eq!(c, Code::ResourceExhausted);
+    assert!(m.contains("response limit"), "{m}");
+    assert_eq!(server.active().await, 0);
+    let mut ids: Vec<u64> = client
+        .create(houses(&[1, 2]), spec.clone(), EpisodeConfig::default(), 1)
+        .await
+        .unwrap()
+        .iter()
+        .map(|o| o.env_id)
+        .collect();
+    ids.push(client.create(houses(&[3]), spec, EpisodeConfig::default(), 2).await.unwrap()[0].env_id);
+    let (c, _) = code(client.step(&ids, &[4, 4, 4]).await);
+    assert_eq!(c, Code::ResourceExhausted);
+    let (c, _) = code(client.reset(&ids).await);
+    assert_eq!(c, Code::ResourceExhausted);
+    // nothing moved: every environment's next step is its first
+    let obs = client.step(&ids[..2], &[4, 4]).await.unwrap();
+    assert!(obs.iter().all(|o| o.step == 1));
+    assert_eq!(client.step(&ids[2..], &[4]).await.unwrap()[0].step, 1);
     server.stop().await;
 }
 

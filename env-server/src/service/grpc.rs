@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::env_service_server::{EnvService, EnvServiceServer};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio_stream::StreamExt;
 use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tonic::{Code, Request, Response, Status, Streaming};
@@ -287,37 +287,83 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, PoolError> + 
     }
 }
 
-async fn do_create(
-    pool: Arc<EnvPool>,
-    owner: u64,
-    req: pb::CreateEnvsRequest,
-) -> Result<pb::CreateEnvsResponse, Status> {
-    let houses = req.houses.iter().map(house_from_proto).collect::<Result<Vec<_>, _>>().map_err(|e| status_of(&e))?;
-    let spec = spec_from_proto(req.observation.as_ref());
-    let episode = episode_from_proto(req.episode.as_ref()).map_err(|e| status_of(&e))?;
-    let seed = req.seed;
-    let obs = blocking(move || pool.create(owner, houses, spec, episode, seed)).await?;
-    Ok(pb::CreateEnvsResponse {
-        env_ids: obs.iter().map(|o| o.env_id).collect(),
-        observations: obs.into_iter().map(obs_to_proto).collect(),
-        num_classes: num_classes() as u32,
-        class_names: class_names(),
-    })
+/// Proto framing per observation and per response, on top of the payload bytes.
+const OBSERVATION_OVERHEAD: usize = 256;
+const RESPONSE_OVERHEAD: usize = 16 << 10;
+
+/// Refuses a batch whose response would exceed the server's message limit, before anything moves.
+fn check_response(payload: usize, n: usize, limit: usize) -> Result<(), PoolError> {
+    let bytes = payload.saturating_add(n.saturating_mul(OBSERVATION_OVERHEAD)).saturating_add(RESPONSE_OVERHEAD);
+    if bytes > limit {
+        return Err(PoolError::ResourceExhausted(format!(
+            "the observations of this batch of {n} environments take about {bytes} bytes, more than the server's \
+             response limit of {limit} bytes; use smaller batches or views"
+        )));
+    }
+    Ok(())
 }
 
-async fn do_step(pool: Arc<EnvPool>, req: pb::StepRequest) -> Result<pb::StepResponse, Status> {
-    let obs = blocking(move || pool.step(&req.env_ids, &req.actions)).await?;
-    Ok(pb::StepResponse { observations: obs.into_iter().map(obs_to_proto).collect() })
-}
+impl GrpcEnvService {
+    async fn do_create(&self, owner: u64, req: pb::CreateEnvsRequest) -> Result<pb::CreateEnvsResponse, Status> {
+        let houses =
+            req.houses.iter().map(house_from_proto).collect::<Result<Vec<_>, _>>().map_err(|e| status_of(&e))?;
+        let spec = spec_from_proto(req.observation.as_ref());
+        let episode = episode_from_proto(req.episode.as_ref()).map_err(|e| status_of(&e))?;
+        let n = houses.len();
+        self.pool.validate_spec(&spec).map_err(|e| status_of(&e))?;
+        check_response(spec.observation_bytes().saturating_mul(n), n, self.max_response_bytes)
+            .map_err(|e| status_of(&e))?;
+        let (pool, seed) = (self.pool.clone(), req.seed);
+        let obs = blocking(move || pool.create(owner, houses, spec, episode, seed)).await?;
+        Ok(pb::CreateEnvsResponse {
+            env_ids: obs.iter().map(|o| o.env_id).collect(),
+            observations: obs.into_iter().map(obs_to_proto).collect(),
+            num_classes: num_classes() as u32,
+            class_names: class_names(),
+        })
+    }
 
-async fn do_reset(pool: Arc<EnvPool>, req: pb::ResetRequest) -> Result<pb::ResetResponse, Status> {
-    let obs = blocking(move || pool.reset(&req.env_ids)).await?;
-    Ok(pb::ResetResponse { observations: obs.into_iter().map(obs_to_proto).collect() })
-}
+    async fn do_step(&self, req: pb::StepRequest) -> Result<pb::StepResponse, Status> {
+        let (pool, limit) = (self.pool.clone(), self.max_response_bytes);
+        let obs = blocking(move || {
+            check_response(pool.observation_bytes(&req.env_ids), req.env_ids.len(), limit)?;
+            pool.step(&req.env_ids, &req.actions)
+        })
+        .await?;
+        Ok(pb::StepResponse { observations: obs.into_iter().map(obs_to_proto).collect() })
+    }
 
-async fn do_close(pool: Arc<EnvPool>, req: pb::CloseEnvsRequest) -> Result<pb::CloseEnvsResponse, Status> {
-    let closed = blocking(move || Ok(pool.close(&req.env_ids))).await?;
-    Ok(pb::CloseEnvsResponse { closed: closed as u32 })
+    async fn do_reset(&self, req: pb::ResetRequest) -> Result<pb::ResetResponse, Status> {
+        let (pool, limit) = (self.pool.clone(), self.max_response_bytes);
+        let obs = blocking(move || {
+            check_response(pool.observation_bytes(&req.env_ids), req.env_ids.len(), limit)?;
+            pool.reset(&req.env_ids)
+        })
+        .await?;
+        Ok(pb::ResetResponse { observations: obs.into_iter().map(obs_to_proto).collect() })
+    }
+
+    async fn do_close(&self, req: pb::CloseEnvsRequest) -> Result<pb::CloseEnvsResponse, Status> {
+        let pool = self.pool.clone();
+        let closed = blocking(move || Ok(pool.close(&req.env_ids))).await?;
+        Ok(pb::CloseEnvsResponse { closed: closed as u32 })
+    }
+
+    async fn session_request(&self, owner: u64, req: pb::SessionRequest) -> pb::SessionResponse {
+        use pb::session_request::Request as Rq;
+        use pb::session_response::Response as Rs;
+        let result = match req.request {
+            Some(Rq::Create(r)) => self.do_create(owner, r).await.map(Rs::Created),
+            Some(Rq::Step(r)) => self.do_step(r).await.map(Rs::Stepped),
+            Some(Rq::Reset(r)) => self.do_reset(r).await.map(Rs::Reset),
+            Some(Rq::Close(r)) => self.do_close(r).await.map(Rs::Closed),
+            None => Err(Status::invalid_argument("a session request carries no request")),
+        };
+        let response = result.unwrap_or_else(|status| {
+            Rs::Error(pb::SessionError { code: status.code() as i32, message: status.message().to_string() })
+        });
+        pb::SessionResponse { response: Some(response) }
+    }
 }
 
 /// Frees a session's environments when the session task ends, however it ends.
@@ -333,35 +379,36 @@ impl Drop for OwnerGuard {
     }
 }
 
-async fn session_request(pool: &Arc<EnvPool>, owner: u64, req: pb::SessionRequest) -> pb::SessionResponse {
-    use pb::session_request::Request as Rq;
-    use pb::session_response::Response as Rs;
-    let result = match req.request {
-        Some(Rq::Create(r)) => do_create(pool.clone(), owner, r).await.map(Rs::Created),
-        Some(Rq::Step(r)) => do_step(pool.clone(), r).await.map(Rs::Stepped),
-        Some(Rq::Reset(r)) => do_reset(pool.clone(), r).await.map(Rs::Reset),
-        Some(Rq::Close(r)) => do_close(pool.clone(), r).await.map(Rs::Closed),
-        None => Err(Status::invalid_argument("a session request carries no request")),
-    };
-    let response = result.unwrap_or_else(|status| {
-        Rs::Error(pb::SessionError { code: status.code() as i32, message: status.message().to_string() })
-    });
-    pb::SessionResponse { response: Some(response) }
-}
-
 /// The tonic `EnvService` over a shared pool.
 #[derive(Debug, Clone)]
 pub struct GrpcEnvService {
     pool: Arc<EnvPool>,
     unary_owner: u64,
     ipc_service: String,
+    max_response_bytes: usize,
+    /// Set when the server shuts down, so that open sessions end and graceful shutdown completes.
+    stop: Arc<watch::Sender<bool>>,
 }
 
 impl GrpcEnvService {
-    /// A service over `pool`; unary-created environments get an owner of their own.
-    pub fn new(pool: Arc<EnvPool>, ipc_service: Option<String>) -> GrpcEnvService {
+    /// A service over `pool` with the limits and IPC name of `config`; unary-created
+    /// environments get an owner of their own.
+    pub fn new(pool: Arc<EnvPool>, config: &ServerConfig) -> GrpcEnvService {
         let unary_owner = pool.new_owner();
-        GrpcEnvService { pool, unary_owner, ipc_service: ipc_service.unwrap_or_default() }
+        let stop = Arc::new(watch::Sender::new(false));
+        GrpcEnvService {
+            pool,
+            unary_owner,
+            ipc_service: config.ipc_service.clone().unwrap_or_default(),
+            max_response_bytes: config.max_response_bytes,
+            stop,
+        }
+    }
+
+    /// Ends every open session (with UNAVAILABLE) and refuses new ones; used at shutdown, since
+    /// a graceful shutdown waits for open streams.
+    pub fn stop_sessions(&self) {
+        self.stop.send_replace(true);
     }
 
     /// The owner id of environments created by unary `CreateEnvs` (the ones under lease).
@@ -394,19 +441,28 @@ impl EnvService for GrpcEnvService {
         request: Request<Streaming<pb::SessionRequest>>,
     ) -> Result<Response<Self::SessionStream>, Status> {
         let mut inbound = request.into_inner();
-        let pool = self.pool.clone();
-        let owner = pool.new_owner();
+        let mut stop = self.stop.subscribe();
+        if *stop.borrow() {
+            return Err(Status::unavailable("the env-server is shutting down"));
+        }
+        let service = self.clone();
+        let owner = service.pool.new_owner();
         let (tx, rx) = mpsc::channel::<Result<pb::SessionResponse, Status>>(4);
         tokio::spawn(async move {
-            let _guard = OwnerGuard { pool: pool.clone(), owner };
+            let _guard = OwnerGuard { pool: service.pool.clone(), owner };
             loop {
                 let next = tokio::select! {
-                    next = inbound.message() => next,
+                    next = inbound.message() => Some(next),
                     () = tx.closed() => break,
+                    _ = stop.wait_for(|&stopped| stopped) => None,
+                };
+                let Some(next) = next else {
+                    let _ = tx.send(Err(Status::unavailable("the env-server is shutting down"))).await;
+                    break;
                 };
                 match next {
                     Ok(Some(req)) => {
-                        let response = session_request(&pool, owner, req).await;
+                        let response = service.session_request(owner, req).await;
                         if tx.send(Ok(response)).await.is_err() {
                             break;
                         }
@@ -427,22 +483,22 @@ impl EnvService for GrpcEnvService {
         &self,
         request: Request<pb::CreateEnvsRequest>,
     ) -> Result<Response<pb::CreateEnvsResponse>, Status> {
-        do_create(self.pool.clone(), self.unary_owner, request.into_inner()).await.map(Response::new)
+        self.do_create(self.unary_owner, request.into_inner()).await.map(Response::new)
     }
 
     async fn step(&self, request: Request<pb::StepRequest>) -> Result<Response<pb::StepResponse>, Status> {
-        do_step(self.pool.clone(), request.into_inner()).await.map(Response::new)
+        self.do_step(request.into_inner()).await.map(Response::new)
     }
 
     async fn reset(&self, request: Request<pb::ResetRequest>) -> Result<Response<pb::ResetResponse>, Status> {
-        do_reset(self.pool.clone(), request.into_inner()).await.map(Response::new)
+        self.do_reset(request.into_inner()).await.map(Response::new)
     }
 
     async fn close_envs(
         &self,
         request: Request<pb::CloseEnvsRequest>,
     ) -> Result<Response<pb::CloseEnvsResponse>, Status> {
-        do_close(self.pool.clone(), request.into_inner()).await.map(Response::new)
+        self.do_close(request.into_inner()).await.map(Response::new)
     }
 }
 
@@ -454,7 +510,12 @@ pub async fn serve_grpc(
     config: ServerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServiceError> {
-    let service = GrpcEnvService::new(pool.clone(), config.ipc_service.clone());
+    let service = GrpcEnvService::new(pool.clone(), &config);
+    let stopper = service.clone();
+    let shutdown = async move {
+        shutdown.await;
+        stopper.stop_sessions();
+    };
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<EnvServiceServer<GrpcEnvService>>().await;
     let reflection = tonic_reflection::server::Builder::configure()

@@ -84,6 +84,21 @@ impl Default for ObsSpec {
     }
 }
 
+impl ObsSpec {
+    /// Payload bytes of one observation with this spec (depth counted at 4 bytes a value), so
+    /// that a transport can refuse a batch whose answer would exceed its message limit.
+    pub fn observation_bytes(&self) -> usize {
+        let view = self.width.saturating_mul(self.height);
+        let per_view = 3 * usize::from(self.rgb) + 4 * usize::from(self.depth) + usize::from(self.semantic);
+        let cells = self.map_size.saturating_mul(self.map_size);
+        view.saturating_mul(4 * per_view + usize::from(self.target_mask))
+            .saturating_add(cells * usize::from(self.free_space_map))
+            .saturating_add(
+                cells.saturating_mul(SEMANTIC_SCALES.len() * num_classes()) * usize::from(self.semantic_maps),
+            )
+    }
+}
+
 /// One environment's observation after a create, step or reset.
 ///
 /// After a step that ended an episode, `reward`, `done`, `success` and `collision` describe that
@@ -354,7 +369,8 @@ impl EnvPool {
         self.epoch.elapsed().as_millis() as u64
     }
 
-    fn validate_spec(&self, spec: &ObsSpec) -> Result<(), PoolError> {
+    /// Checks an observation spec against the pool's limits (what `create` checks first).
+    pub fn validate_spec(&self, spec: &ObsSpec) -> Result<(), PoolError> {
         let bad = |m: String| Err(PoolError::InvalidArgument(m));
         if spec.width == 0 || spec.height == 0 {
             return bad(format!("view size {}x{} must be at least 1x1", spec.width, spec.height));
@@ -612,6 +628,12 @@ impl EnvPool {
         })
     }
 
+    /// Payload bytes of one observation of each known id, summed (unknown ids count 0).
+    pub fn observation_bytes(&self, ids: &[u64]) -> usize {
+        let slots = self.read_slots();
+        ids.iter().filter_map(|id| slots.get(id)).map(|s| s.lock().spec.observation_bytes()).sum()
+    }
+
     /// The ids of an owner's environments, ascending.
     pub fn owned(&self, owner: u64) -> Vec<u64> {
         self.read_slots().iter().filter(|(_, s)| s.owner == owner).map(|(&id, _)| id).collect()
@@ -754,6 +776,31 @@ mod tests {
         // freed slots return to the budget
         assert_eq!(two(&pool, 3).len(), 2);
         assert_ne!(pool.new_owner(), pool.new_owner());
+    }
+
+    #[test]
+    fn observation_bytes_match_the_observations() {
+        let pool = pool(4);
+        let spec = ObsSpec {
+            depth: true,
+            semantic: true,
+            free_space_map: true,
+            semantic_maps: true,
+            target_mask: true,
+            map_size: 8,
+            ..small()
+        };
+        let obs = pool.create(1, vec![HouseSource::Seed(4)], spec.clone(), EpisodeConfig::default(), 0).unwrap();
+        let o = &obs[0];
+        let bytes = o.rgb.len()
+            + 4 * o.depth.len()
+            + o.semantic.len()
+            + o.free_space_map.len()
+            + o.semantic_maps.len()
+            + o.target_mask.len();
+        assert_eq!(spec.observation_bytes(), bytes);
+        assert_eq!(pool.observation_bytes(&[o.env_id, o.env_id + 100]), bytes);
+        assert!(o.free_space_map.iter().all(|&c| c <= 1));
     }
 
     #[test]

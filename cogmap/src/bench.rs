@@ -30,6 +30,27 @@ enum BenchWhat {
     /// The simulator and the EnvService: frames/s and steps/s on one core, and steps/s through
     /// gRPC on loopback and through iceoryx2 shared memory (batches of 16 environments, 4 views).
     Env(EnvBenchArgs),
+    /// The networks' CPU training machinery: one training step of the reference net of
+    /// `shared/bench/torch_conv_step.py` (batch 32x3x64x64, AdamW), with cogmap's ops and with
+    /// stock candle side by side.
+    Models(ModelsBenchArgs),
+}
+
+/// Arguments of `cogmap bench models`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelsBenchArgs {
+    /// Print only the JSON line on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Timed training steps (after warm-up); the medians are reported.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// Threads (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Skip the stock-candle side of the comparison (it is ~5x slower).
+    #[arg(long)]
+    no_stock: bool,
 }
 
 /// Arguments of `cogmap bench env`.
@@ -56,6 +77,7 @@ pub struct EnvBenchArgs {
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     match args.what {
         BenchWhat::Env(a) => bench_env(a),
+        BenchWhat::Models(a) => bench_models(a),
     }
 }
 
@@ -242,4 +264,36 @@ fn bench_ipc(pool: Arc<EnvPool>, houses: &[HouseSource], spec: &ObsSpec, batches
         Err(_) => tracing::warn!("the shared-memory server thread panicked"),
     }
     result
+}
+
+fn bench_models(args: ModelsBenchArgs) -> anyhow::Result<()> {
+    use cogmap_models::bench::{RefImpl, reference_step_with};
+    let threads = args.threads.unwrap_or_else(rayon::current_num_threads).max(1);
+    let ours = reference_step_with(RefImpl::Cogmap, threads, args.steps).context("timing the reference net")?;
+    eprintln!(
+        "reference net, cogmap ops, {threads} threads: forward {:.1} ms, backward {:.1} ms, optimizer {:.2} ms, total {:.1} ms",
+        ours.forward_ms, ours.backward_ms, ours.optimizer_ms, ours.total_ms
+    );
+    let stock = if args.no_stock {
+        None
+    } else {
+        let t = reference_step_with(RefImpl::StockCandle, threads, args.steps.min(5))
+            .context("timing the reference net on stock candle")?;
+        eprintln!("reference net, stock candle 0.11.1: total {:.1} ms", t.total_ms);
+        Some(t)
+    };
+    let json = serde_json::json!({
+        "reference_step_ms": ours.total_ms,
+        "reference_forward_ms": ours.forward_ms,
+        "reference_backward_ms": ours.backward_ms,
+        "reference_optimizer_ms": ours.optimizer_ms,
+        "stock_candle_reference_step_ms": stock.as_ref().map(|t| t.total_ms),
+        "threads": threads,
+        "steps": args.steps,
+    });
+    if !args.json {
+        eprintln!("{}", serde_json::to_string_pretty(&json).context("encoding results")?);
+    }
+    println!("{json}");
+    Ok(())
 }

@@ -27,6 +27,12 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // candle's own element-wise worker threads spin while they wait; beside rayon's pool on a
+    // small machine that costs more than it gains, so they are off unless the user asks for them.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: nothing else runs yet (first statement of main, before any thread starts).
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

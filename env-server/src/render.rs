@@ -615,12 +615,7 @@ impl Renderer {
                 let r1 = (row_hi((eye - z0) / x.t_in) + 1).max(0) as usize;
                 if r0 < r1 {
                     let key = base | x.face;
-                    for (d, k) in s.depth[r0..r1].iter_mut().zip(&mut s.key[r0..r1]) {
-                        if x.t_in < *d {
-                            *d = x.t_in;
-                            *k = key;
-                        }
-                    }
+                    depth_test(&mut s.depth[r0..r1], &mut s.key[r0..r1], x.t_in, key);
                 }
             }
         }
@@ -643,21 +638,24 @@ impl Renderer {
         let scene = &*self.scene;
         let (w, h) = (self.camera.width, self.camera.height);
         let eye = self.camera.eye_height;
-        let (plane_depth, plane_bright, ceiling_rgb) =
-            (&self.plane_depth[..], &self.plane_bright[..], &self.ceiling_rgb[..]);
         let (seg_t, seg_room) = (&s.seg_t[..], &s.seg_room[..]);
         // the pixel writes below rely on these (rows come from runs of `s.key`)
         if c >= w || s.key.len() != h {
             return;
         }
+        // every per-row table cut to `h` rows, so that indexing by a row below `end <= h` needs no check
+        let (plane_depth, plane_bright, ceiling_rgb) =
+            (&self.plane_depth[..h], &self.plane_bright[..h], &self.ceiling_rgb[..h]);
+        let (row_y, keys, depths) = (&self.row_y[..h], &s.key[..h], &s.depth[..h]);
         let mut r = 0;
         while r < h {
-            let key = s.key[r];
-            let end = run_end(&s.key, r);
+            let key = keys[r];
+            let end = run_end(keys, r).min(h);
             match key {
                 KEY_FLOOR => {
                     let mut cur = u16::MAX;
                     let mut paint = Paint { lanes: 0, tex: 0, k: 0.0 };
+                    let mut map = tex.map(0);
                     let (mut ax, mut bx, mut ay, mut by) = (0.0, 0.0, 0.0, 0.0);
                     let mut j = 0;
                     // nearest (bottom) row first, so that the walked cells are visited in order
@@ -673,13 +671,14 @@ impl Renderer {
                         if u16::from(room) != cur {
                             cur = u16::from(room);
                             paint = self.floor_paint.get(usize::from(room)).copied().unwrap_or(paint);
+                            map = tex.map(paint.tex);
                             (ax, bx) = (pose.x * paint.k, dir[0] * paint.k);
                             (ay, by) = (pose.y * paint.k, dir[1] * paint.k);
                         }
                         let k = if paint.tex == 0 {
                             plane_bright[row]
                         } else {
-                            (plane_bright[row] * tex.texel(paint.tex, ax + t * bx, ay + t * by)) >> 8
+                            (plane_bright[row] * texel(map, ax + t * bx, ay + t * by)) >> 8
                         };
                         // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
                         unsafe { out.put(p, t, CLASS_FLOOR, paint.rgb(k)) };
@@ -703,7 +702,7 @@ impl Renderer {
                 _ => {
                     let b = &self.boxes[(key >> 2) as usize];
                     let face = key & 3;
-                    let t0 = s.depth[r];
+                    let t0 = depths[r];
                     let (px, py) = (pose.x + t0 * dir[0], pose.y + t0 * dir[1]);
                     let paint = if b.room_faced {
                         // a wall takes the paint of the room its face looks into
@@ -728,9 +727,10 @@ impl Renderer {
                             } else {
                                 let (vk0, dvk) = (eye * paint.k, t0 * paint.k);
                                 let uk = u * paint.k;
-                                for row in r..end {
-                                    let vk = vk0 - self.row_y[row] * dvk;
-                                    let k = (kb * tex.texel(paint.tex, uk + 0.37 * vk, vk)) >> 8;
+                                let map = tex.map(paint.tex);
+                                for (row, &y) in (r..end).zip(&row_y[r..end]) {
+                                    let vk = vk0 - y * dvk;
+                                    let k = (kb * texel(map, uk + 0.37 * vk, vk)) >> 8;
                                     // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
                                     unsafe { out.put(row * w + c, t0, class, paint.rgb(k)) };
                                 }
@@ -740,13 +740,11 @@ impl Renderer {
                             let light = if face == FACE_TOP { 1.0 } else { 0.55 };
                             let (ax, bx) = (pose.x * paint.k, dir[0] * paint.k);
                             let (ay, by) = (pose.y * paint.k, dir[1] * paint.k);
-                            for (row, &t) in s.depth[r..end].iter().enumerate() {
+                            let map = tex.map(paint.tex);
+                            for (row, &t) in depths[r..end].iter().enumerate() {
                                 let kb = fx(light / (1.0 + FALLOFF * t));
-                                let k = if paint.tex == 0 {
-                                    kb
-                                } else {
-                                    (kb * tex.texel(paint.tex, ax + t * bx, ay + t * by)) >> 8
-                                };
+                                let k =
+                                    if paint.tex == 0 { kb } else { (kb * texel(map, ax + t * bx, ay + t * by)) >> 8 };
                                 // SAFETY: row < h = s.key.len() and c < w (checked above), so the pixel is in the frame
                                 unsafe { out.put((r + row) * w + c, t, class, paint.rgb(k)) };
                             }
@@ -755,6 +753,40 @@ impl Renderer {
                 }
             }
             r = end;
+        }
+    }
+}
+
+/// Where `t` is nearer than `depth`, sets the depth to `t` and the key to `key` (a face at one
+/// depth over a run of rows).
+#[inline(always)]
+fn depth_test(depth: &mut [f32], keys: &mut [u32], t: f32, key: u32) {
+    let n = depth.len().min(keys.len());
+    let (depth, keys) = (&mut depth[..n], &mut keys[..n]);
+    let mut i = 0;
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is part of the x86-64 baseline; every access is at i..i + 4 <= n
+        unsafe {
+            let (tv, kv) = (_mm_set1_ps(t), _mm_set1_epi32(key as i32));
+            while i + 4 <= n {
+                let dp = depth.as_mut_ptr().add(i);
+                let kp = keys.as_mut_ptr().add(i) as *mut __m128i;
+                let d = _mm_loadu_ps(dp);
+                let m = _mm_cmplt_ps(tv, d);
+                _mm_storeu_ps(dp, _mm_or_ps(_mm_and_ps(m, tv), _mm_andnot_ps(m, d)));
+                let mi = _mm_castps_si128(m);
+                let k = _mm_loadu_si128(kp);
+                _mm_storeu_si128(kp, _mm_or_si128(_mm_and_si128(mi, kv), _mm_andnot_si128(mi, k)));
+                i += 4;
+            }
+        }
+    }
+    for (d, k) in depth[i..].iter_mut().zip(&mut keys[i..]) {
+        if t < *d {
+            *d = t;
+            *k = key;
         }
     }
 }
@@ -838,11 +870,17 @@ impl Textures {
         }
     }
 
-    /// The brightness factor (1/256 units) of pattern `tex` at texel coordinates (x, y).
+    /// The map of pattern `tex` (plain, all 256, for an unknown pattern).
     #[inline(always)]
-    fn texel(&self, tex: u8, x: f32, y: f32) -> u32 {
-        self.maps.get(usize::from(tex)).map_or(256, |m| u32::from(m[texel_index(x, y)]))
+    fn map(&self, tex: u8) -> &[u16; TEX * TEX] {
+        self.maps.get(usize::from(tex)).unwrap_or(&self.maps[0])
     }
+}
+
+/// The brightness factor (1/256 units) of a texture map at texel coordinates (x, y).
+#[inline(always)]
+fn texel(map: &[u16; TEX * TEX], x: f32, y: f32) -> u32 {
+    u32::from(map[texel_index(x, y)])
 }
 
 /// The index in a texture of the texel at (x, y), wrapping: adding 1.5 * 2^23 leaves the nearest
@@ -1118,6 +1156,28 @@ mod tests {
         assert!(class_diff * 10_000 <= pixels, "{class_diff} of {pixels} pixels differ in class");
         assert!(depth_diff * 10_000 <= pixels, "{depth_diff} of {pixels} pixels differ in depth");
         eprintln!("class differs at {class_diff}, depth at {depth_diff} of {pixels} pixels");
+    }
+
+    #[test]
+    fn the_vector_depth_test_matches_the_scalar_one() {
+        use rand::{Rng, SeedableRng};
+        use rand_chacha::ChaCha8Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut changed = 0;
+        for n in 0..40 {
+            let depth: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..4.0)).collect();
+            let keys: Vec<u32> = (0..n).map(|_| rng.random::<u32>()).collect();
+            let (t, key) = (rng.random_range(0.0..4.0), rng.random::<u32>());
+            let (mut d, mut k) = (depth.clone(), keys.clone());
+            depth_test(&mut d, &mut k, t, key);
+            for i in 0..n {
+                let nearer = t < depth[i];
+                assert_eq!(d[i].to_bits(), if nearer { t } else { depth[i] }.to_bits());
+                assert_eq!(k[i], if nearer { key } else { keys[i] });
+                changed += usize::from(nearer);
+            }
+        }
+        assert!(changed > 100);
     }
 
     #[test]

@@ -1,0 +1,259 @@
+//! Timing of the reference net's training step, the same net and batch as `shared/bench/torch_conv_step.py`,
+//! so that cogmap's ops, candle's stock ops and PyTorch can be compared side by side.
+//!
+//! The net (batch x: 32x3x64x64, target: 32x64): conv 3->32 k3 s2 p1 + BatchNorm(32, training) + relu,
+//! conv 32->64 k3 s2 p1 + relu, conv 64->64 k3 s2 p1 + relu, nearest up-sampling to 16x16, avg-pool 2,
+//! max-pool 2, mean over H and W, MSE against the target, AdamW (lr 1e-3, betas 0.9/0.999, eps 1e-8,
+//! weight decay 0.01).
+
+use std::time::Instant;
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use candle_nn::{AdamW, BatchNorm, ModuleT, Optimizer, ParamsAdamW};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::ops::{self, BatchNorm2d, Conv2d, Conv2dConfig};
+
+/// Why a benchmark could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// A tensor operation failed.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The rayon thread pool could not be built.
+    #[error("thread pool: {0}")]
+    ThreadPool(#[from] rayon::ThreadPoolBuildError),
+    /// `steps` or `threads` was zero.
+    #[error("steps and threads must be positive")]
+    Empty,
+}
+
+/// Which implementation of the convolutions, pooling and up-sampling the reference net uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefImpl {
+    /// cogmap's custom ops (`crate::ops`).
+    Cogmap,
+    /// candle 0.11's own `conv2d`, `upsample_nearest2d`, `avg_pool2d`, `max_pool2d`.
+    StockCandle,
+}
+
+/// Median milliseconds of each phase of one training step of the reference net.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ReferenceTiming {
+    /// Which ops the net used.
+    pub implementation: RefImpl,
+    /// Rayon threads the step ran on.
+    pub threads: usize,
+    /// Timed steps (after warm-up) the medians are over.
+    pub steps: usize,
+    /// Forward pass and loss, up to reading the loss value.
+    pub forward_ms: f64,
+    /// `loss.backward()`.
+    pub backward_ms: f64,
+    /// The AdamW step.
+    pub optimizer_ms: f64,
+    /// The whole step.
+    pub total_ms: f64,
+    /// The loss of the last step (to check that both implementations compute the same thing).
+    pub last_loss: f32,
+}
+
+const WARMUP: usize = 3;
+
+fn seeded(rng: &mut ChaCha8Rng, dims: &[usize], scale: f32) -> candle_core::Result<Tensor> {
+    let n: usize = dims.iter().product();
+    // Uniform with the variance of a normal of standard deviation `scale`.
+    let a = scale * 3f32.sqrt();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-a..a)).collect();
+    Tensor::from_vec(v, dims, &Device::Cpu)
+}
+
+struct RefNet {
+    imp: RefImpl,
+    convs: [Conv2d; 3],
+    bn: BatchNorm,
+    fused_bn: BatchNorm2d,
+    vars: Vec<Var>,
+}
+
+impl RefNet {
+    fn new(imp: RefImpl, rng: &mut ChaCha8Rng) -> candle_core::Result<Self> {
+        let cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let mut vars = Vec::new();
+        let mut conv = |cin: usize, cout: usize| -> candle_core::Result<Conv2d> {
+            let bound = 1.0 / ((cin * 9) as f32).sqrt();
+            let w = Var::from_tensor(&seeded(rng, &[cout, cin, 3, 3], bound)?)?;
+            let b = Var::from_tensor(&seeded(rng, &[cout], bound)?)?;
+            let layer = Conv2d::new(w.as_tensor().clone(), Some(b.as_tensor().clone()), cfg);
+            vars.push(w);
+            vars.push(b);
+            Ok(layer)
+        };
+        let convs = [conv(3, 32)?, conv(32, 64)?, conv(64, 64)?];
+        let gamma = Var::ones(32, DType::F32, &Device::Cpu)?;
+        let beta = Var::zeros(32, DType::F32, &Device::Cpu)?;
+        let bn = BatchNorm::new(
+            32,
+            Tensor::zeros(32, DType::F32, &Device::Cpu)?,
+            Tensor::ones(32, DType::F32, &Device::Cpu)?,
+            gamma.as_tensor().clone(),
+            beta.as_tensor().clone(),
+            1e-5,
+        )?;
+        let fused_bn = BatchNorm2d::new(
+            gamma.as_tensor().clone(),
+            beta.as_tensor().clone(),
+            Tensor::zeros(32, DType::F32, &Device::Cpu)?,
+            Tensor::ones(32, DType::F32, &Device::Cpu)?,
+            true,
+        )?;
+        vars.push(gamma);
+        vars.push(beta);
+        Ok(Self { imp, convs, bn, fused_bn, vars })
+    }
+
+    fn conv(&self, i: usize, x: &Tensor) -> candle_core::Result<Tensor> {
+        let c = &self.convs[i];
+        match self.imp {
+            RefImpl::Cogmap => candle_nn::Module::forward(c, x),
+            RefImpl::StockCandle => {
+                let cfg = c.config();
+                let y = x.conv2d(c.weight(), cfg.padding, cfg.stride, cfg.dilation, cfg.groups)?;
+                match c.bias() {
+                    Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+                    None => Ok(y),
+                }
+            }
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.conv(0, x)?;
+        let x = match self.imp {
+            RefImpl::Cogmap => self.fused_bn.forward_t(&x, true)?,
+            RefImpl::StockCandle => self.bn.forward_t(&x, true)?.relu()?,
+        };
+        let x = self.conv(1, &x)?.relu()?;
+        let x = self.conv(2, &x)?.relu()?;
+        let x = match self.imp {
+            RefImpl::Cogmap => {
+                let x = ops::upsample_nearest2d(&x, 16, 16)?;
+                let x = ops::avg_pool2d(&x, 2, 2)?;
+                ops::max_pool2d(&x, 2, 2, 0)?
+            }
+            RefImpl::StockCandle => x.upsample_nearest2d(16, 16)?.avg_pool2d(2)?.max_pool2d(2)?,
+        };
+        x.mean(D::Minus1)?.mean(D::Minus1)
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
+}
+
+/// Times `steps` training steps (after a short warm-up) of the reference net built on `imp`, on a
+/// rayon pool of `threads` threads; deterministic inputs and weights (seed 0).
+pub fn reference_step_with(imp: RefImpl, threads: usize, steps: usize) -> Result<ReferenceTiming, BenchError> {
+    if threads == 0 || steps == 0 {
+        return Err(BenchError::Empty);
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    pool.install(|| {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let net = RefNet::new(imp, &mut rng)?;
+        let x = seeded(&mut rng, &[32, 3, 64, 64], 1.0)?;
+        let target = seeded(&mut rng, &[32, 64], 1.0)?;
+        let params = ParamsAdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 };
+        let mut opt = AdamW::new(net.vars.clone(), params)?;
+        let (mut fwd, mut bwd, mut step, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut last_loss = f32::NAN;
+        for i in 0..WARMUP + steps {
+            let t0 = Instant::now();
+            let loss = net.forward(&x)?.sub(&target)?.sqr()?.mean_all()?;
+            last_loss = loss.to_scalar::<f32>()?;
+            let t1 = Instant::now();
+            let grads = loss.backward()?;
+            let t2 = Instant::now();
+            opt.step(&grads)?;
+            drop(grads);
+            let t3 = Instant::now();
+            if i >= WARMUP {
+                fwd.push((t1 - t0).as_secs_f64() * 1e3);
+                bwd.push((t2 - t1).as_secs_f64() * 1e3);
+                step.push((t3 - t2).as_secs_f64() * 1e3);
+                total.push((t3 - t0).as_secs_f64() * 1e3);
+            }
+        }
+        Ok(ReferenceTiming {
+            implementation: imp,
+            threads,
+            steps,
+            forward_ms: median(&mut fwd),
+            backward_ms: median(&mut bwd),
+            optimizer_ms: median(&mut step),
+            total_ms: median(&mut total),
+            last_loss,
+        })
+    })
+}
+
+/// The reference net's training step on cogmap's ops (what `cogmap bench models` reports as
+/// `reference_step_ms`).
+pub fn reference_step(threads: usize, steps: usize) -> Result<ReferenceTiming, BenchError> {
+    reference_step_with(RefImpl::Cogmap, threads, steps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_implementations_compute_the_same_losses() {
+        let ours = reference_step_with(RefImpl::Cogmap, 2, 2).unwrap();
+        let stock = reference_step_with(RefImpl::StockCandle, 2, 2).unwrap();
+        assert!(ours.last_loss.is_finite() && ours.last_loss > 0.0);
+        // Same weights, same data; the steps differ only by candle's max-pool gradient (0.25 instead
+        // of 1), which after a few small AdamW steps barely moves the loss.
+        assert!((ours.last_loss - stock.last_loss).abs() < 1e-2 * ours.last_loss, "{ours:?} vs {stock:?}");
+        assert!(ours.total_ms > 0.0 && ours.forward_ms > 0.0);
+        assert!(matches!(reference_step(0, 1), Err(BenchError::Empty)));
+    }
+
+    #[test]
+    fn a_tiny_net_on_cogmap_ops_trains() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let w1 = Var::from_tensor(&seeded(&mut rng, &[8, 3, 3, 3], 0.3).unwrap()).unwrap();
+        let w2 = Var::from_tensor(&seeded(&mut rng, &[4, 8, 3, 3], 0.2).unwrap()).unwrap();
+        let b2 = Var::zeros(4, DType::F32, &Device::Cpu).unwrap();
+        let bn = BatchNorm2d::new(
+            Var::ones(8, DType::F32, &Device::Cpu).unwrap().as_tensor().clone(),
+            Var::zeros(8, DType::F32, &Device::Cpu).unwrap().as_tensor().clone(),
+            Tensor::zeros(8, DType::F32, &Device::Cpu).unwrap(),
+            Tensor::ones(8, DType::F32, &Device::Cpu).unwrap(),
+            true,
+        )
+        .unwrap();
+        let x = seeded(&mut rng, &[4, 3, 16, 16], 1.0).unwrap();
+        let target = seeded(&mut rng, &[4, 4], 1.0).unwrap();
+        let forward = || -> candle_core::Result<Tensor> {
+            let h = bn.forward_t(&ops::conv2d(&x, &w1, None, cfg)?, true)?;
+            let h = ops::conv2d(&h, &w2, Some(&b2), cfg)?;
+            let h = ops::max_pool2d(&ops::avg_pool2d(&ops::upsample_nearest2d(&h, 8, 8)?, 2, 2)?, 2, 2, 0)?;
+            h.mean(D::Minus1)?.mean(D::Minus1)?.sub(&target)?.sqr()?.mean_all()
+        };
+        let params = ParamsAdamW { lr: 1e-2, ..Default::default() };
+        let mut opt = AdamW::new(vec![w1.clone(), w2.clone(), b2.clone()], params).unwrap();
+        let first = forward().unwrap().to_scalar::<f32>().unwrap();
+        for _ in 0..150 {
+            opt.backward_step(&forward().unwrap()).unwrap();
+        }
+        let last = forward().unwrap().to_scalar::<f32>().unwrap();
+        assert!(last < 0.1 * first, "loss went from {first} to {last}");
+    }
+}

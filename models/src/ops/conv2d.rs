@@ -1,0 +1,725 @@
+//! 2-D convolution (NCHW, f32, CPU) as candle custom ops, forward and backward.
+//!
+//! candle 0.11's CPU convolution computes its input gradient through a naive transposed-convolution
+//! loop and does not use a second thread in the backward pass. Here the forward pass is im2col + gemm,
+//! the input gradient is gemm + col2im, the weight gradient is im2col + gemm, each parallel over
+//! the batch with rayon (one task per thread, single-threaded gemm inside every task; gemm's own
+//! threading over the small per-image matrices was not benchmarked against it). The forward pass keeps
+//! its im2col matrices for the weight gradient when the kernel needs one. Other dtypes and devices fall
+//! back to candle's own convolution.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
+use candle_nn::{Init, Module, VarBuilder};
+use rayon::prelude::*;
+use std::sync::Mutex;
+
+use super::{cpu_f32, gemm_f32, par_chunk_len};
+
+/// Hyper-parameters of a 2-D convolution (the same meaning as PyTorch's and candle's).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dConfig {
+    /// Zero padding on each side of both spatial dimensions.
+    pub padding: usize,
+    /// Step between two output positions.
+    pub stride: usize,
+    /// Spacing between kernel taps (1 is a dense kernel, >1 an atrous one).
+    pub dilation: usize,
+    /// Number of channel groups; input and output channels must both be divisible by it.
+    pub groups: usize,
+}
+
+impl Default for Conv2dConfig {
+    fn default() -> Self {
+        Self { padding: 0, stride: 1, dilation: 1, groups: 1 }
+    }
+}
+
+impl From<candle_nn::Conv2dConfig> for Conv2dConfig {
+    fn from(c: candle_nn::Conv2dConfig) -> Self {
+        Self { padding: c.padding, stride: c.stride, dilation: c.dilation, groups: c.groups }
+    }
+}
+
+/// Every size of one convolution, computed once from the shapes of its arguments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Geom {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    oc: usize,
+    kh: usize,
+    kw: usize,
+    oh: usize,
+    ow: usize,
+    stride: usize,
+    pad: usize,
+    dil: usize,
+    groups: usize,
+}
+
+impl Geom {
+    fn new(x: &Tensor, w: &Tensor, cfg: Conv2dConfig) -> Result<Self> {
+        let (n, c, h, wd) = x.dims4()?;
+        let (oc, cg, kh, kw) = w.dims4()?;
+        if cfg.stride == 0 || cfg.dilation == 0 || cfg.groups == 0 {
+            bail!("conv2d: stride, dilation and groups must be positive, got {cfg:?}");
+        }
+        if cg * cfg.groups != c || !oc.is_multiple_of(cfg.groups) {
+            bail!("conv2d: input has {c} channels and kernel {:?}, incompatible with {} groups", w.dims(), cfg.groups);
+        }
+        let ext_h = cfg.dilation * (kh - 1) + 1;
+        let ext_w = cfg.dilation * (kw - 1) + 1;
+        if kh == 0 || kw == 0 || h + 2 * cfg.padding < ext_h || wd + 2 * cfg.padding < ext_w {
+            bail!(
+                "conv2d: kernel {kh}x{kw} (dilation {}) does not fit input {h}x{wd} with padding {}",
+                cfg.dilation,
+                cfg.padding
+            );
+        }
+        let oh = (h + 2 * cfg.padding - ext_h) / cfg.stride + 1;
+        let ow = (wd + 2 * cfg.padding - ext_w) / cfg.stride + 1;
+        Ok(Self {
+            n,
+            c,
+            h,
+            w: wd,
+            oc,
+            kh,
+            kw,
+            oh,
+            ow,
+            stride: cfg.stride,
+            pad: cfg.padding,
+            dil: cfg.dilation,
+            groups: cfg.groups,
+        })
+    }
+
+    /// Rows of the im2col matrix of one group.
+    fn kg(&self) -> usize {
+        self.c / self.groups * self.kh * self.kw
+    }
+
+    fn ocg(&self) -> usize {
+        self.oc / self.groups
+    }
+
+    fn p(&self) -> usize {
+        self.oh * self.ow
+    }
+
+    /// A 1x1 stride-1 unpadded convolution: the input image already is its im2col matrix.
+    fn pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// For kernel offset `d` (already minus the padding), the output positions `lo..hi` whose input
+    /// position `o * stride + d` lies inside `0..len`.
+    fn valid(&self, d: isize, len: usize, out: usize) -> (usize, usize) {
+        let s = self.stride as isize;
+        let lo = if d < 0 { ((-d) + s - 1) / s } else { 0 };
+        let rem = len as isize - d;
+        let hi = if rem <= 0 { 0 } else { (rem + s - 1) / s };
+        let lo = (lo as usize).min(out);
+        (lo, (hi as usize).clamp(lo, out))
+    }
+}
+
+/// Unfolds one image `x` (C x H x W) into `cols` ((C*kh*kw) x (OH*OW)).
+fn im2col(g: &Geom, x: &[f32], cols: &mut [f32]) {
+    let (h, w, oh, ow, p) = (g.h, g.w, g.oh, g.ow, g.p());
+    for c in 0..g.c {
+        let xc = &x[c * h * w..(c + 1) * h * w];
+        for ki in 0..g.kh {
+            let dy = (ki * g.dil) as isize - g.pad as isize;
+            let (y_lo, y_hi) = g.valid(dy, h, oh);
+            for kj in 0..g.kw {
+                let dx = (kj * g.dil) as isize - g.pad as isize;
+                let (x_lo, x_hi) = g.valid(dx, w, ow);
+                let row = (c * g.kh + ki) * g.kw + kj;
+                let dst = &mut cols[row * p..(row + 1) * p];
+                dst[..y_lo * ow].fill(0.0);
+                dst[y_hi * ow..].fill(0.0);
+                for oy in y_lo..y_hi {
+                    let iy = (oy * g.stride) as isize + dy;
+                    let xrow = &xc[iy as usize * w..(iy as usize + 1) * w];
+                    let drow = &mut dst[oy * ow..(oy + 1) * ow];
+                    drow[..x_lo].fill(0.0);
+                    drow[x_hi..].fill(0.0);
+                    if x_hi <= x_lo {
+                        // every tap of this kernel column falls in the padding
+                    } else if g.stride == 1 {
+                        let ix0 = (x_lo as isize + dx) as usize;
+                        drow[x_lo..x_hi].copy_from_slice(&xrow[ix0..ix0 + (x_hi - x_lo)]);
+                    } else {
+                        let ix0 = ((x_lo * g.stride) as isize + dx) as usize;
+                        for (d, &v) in drow[x_lo..x_hi].iter_mut().zip(xrow[ix0..].iter().step_by(g.stride)) {
+                            *d = v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Folds `cols` ((C*kh*kw) x (OH*OW)) back into one image `x` (C x H x W), adding overlapping taps.
+fn col2im(g: &Geom, cols: &[f32], x: &mut [f32]) {
+    let (h, w, oh, ow, p) = (g.h, g.w, g.oh, g.ow, g.p());
+    x.fill(0.0);
+    for c in 0..g.c {
+        let xc = &mut x[c * h * w..(c + 1) * h * w];
+        for ki in 0..g.kh {
+            let dy = (ki * g.dil) as isize - g.pad as isize;
+            let (y_lo, y_hi) = g.valid(dy, h, oh);
+            for kj in 0..g.kw {
+                let dx = (kj * g.dil) as isize - g.pad as isize;
+                let (x_lo, x_hi) = g.valid(dx, w, ow);
+                let row = (c * g.kh + ki) * g.kw + kj;
+                let src = &cols[row * p..(row + 1) * p];
+                for oy in y_lo..y_hi {
+                    let iy = (oy * g.stride) as isize + dy;
+                    let xrow = &mut xc[iy as usize * w..(iy as usize + 1) * w];
+                    let srow = &src[oy * ow..(oy + 1) * ow];
+                    if x_hi <= x_lo {
+                        // every tap of this kernel column falls in the padding
+                    } else if g.stride == 1 {
+                        let ix0 = (x_lo as isize + dx) as usize;
+                        for (d, s) in xrow[ix0..ix0 + (x_hi - x_lo)].iter_mut().zip(&srow[x_lo..x_hi]) {
+                            *d += s;
+                        }
+                    } else {
+                        for (ox, s) in srow.iter().enumerate().take(x_hi).skip(x_lo) {
+                            xrow[((ox * g.stride) as isize + dx) as usize] += s;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The forward pass on raw buffers: `x` (N,C,H,W), `w` (OC,C/g,kh,kw), optional `b` (OC). With `keep_cols`
+/// it also returns the im2col matrices of the whole batch, for the weight gradient.
+fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -> (Vec<f32>, Option<Vec<f32>>) {
+    let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let img_in = g.c * g.h * g.w;
+    let img_out = g.oc * p;
+    let img_cols = if g.pointwise() { 0 } else { g.groups * kg * p };
+    let mut out = vec![0f32; g.n * img_out];
+    let chunk = par_chunk_len(g.n);
+    let keep = keep_cols && img_cols > 0;
+    let mut kept = if keep { vec![0f32; g.n * img_cols] } else { Vec::new() };
+    let mut scratch: Vec<Vec<f32>> =
+        if keep { Vec::new() } else { (0..g.n.div_ceil(chunk)).map(|_| vec![0f32; img_cols]).collect() };
+    let kept_chunks: Vec<&mut [f32]> = if keep {
+        kept.chunks_mut(chunk * img_cols).collect()
+    } else {
+        scratch.iter_mut().map(|v| v.as_mut_slice()).collect()
+    };
+    out.par_chunks_mut(chunk * img_out).zip(kept_chunks.into_par_iter()).enumerate().for_each(|(ci, (ys, colbuf))| {
+        for (j, y) in ys.chunks_mut(img_out).enumerate() {
+            let i = ci * chunk + j;
+            let xi = &x[i * img_in..(i + 1) * img_in];
+            let cols: &[f32] = if g.pointwise() {
+                xi
+            } else {
+                let c = if keep { &mut colbuf[j * img_cols..(j + 1) * img_cols] } else { &mut colbuf[..] };
+                im2col(g, xi, c);
+                c
+            };
+            if let Some(b) = b {
+                for (row, &bv) in y.chunks_mut(p).zip(b) {
+                    row.fill(bv);
+                }
+            }
+            for gi in 0..g.groups {
+                gemm_f32(
+                    ocg,
+                    p,
+                    kg,
+                    &mut y[gi * ocg * p..],
+                    p,
+                    b.is_some(),
+                    (&w[gi * ocg * kg..], kg, 1),
+                    (&cols[gi * kg * p..], p, 1),
+                );
+            }
+        }
+    });
+    (out, keep.then_some(kept))
+}
+
+/// The input gradient on raw buffers: `gy` (N,OC,OH,OW), `w` (OC,C/g,kh,kw) -> (N,C,H,W).
+fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
+    let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let img_in = g.c * g.h * g.w;
+    let img_out = g.oc * p;
+    let mut gx = vec![0f32; g.n * img_in];
+    let chunk = par_chunk_len(g.n);
+    gx.par_chunks_mut(chunk * img_in).enumerate().for_each(|(ci, gxs)| {
+        let mut cols = if g.pointwise() { Vec::new() } else { vec![0f32; g.groups * kg * p] };
+        for (j, gxi) in gxs.chunks_mut(img_in).enumerate() {
+            let i = ci * chunk + j;
+            let gyi = &gy[i * img_out..(i + 1) * img_out];
+            let dst: &mut [f32] = if g.pointwise() { gxi } else { &mut cols };
+            for gi in 0..g.groups {
+                // cols_g (kg x P) = W_g^T (kg x ocg) @ gy_g (ocg x P)
+                gemm_f32(
+                    kg,
+                    p,
+                    ocg,
+                    &mut dst[gi * kg * p..],
+                    p,
+                    false,
+                    (&w[gi * ocg * kg..], 1, kg),
+                    (&gyi[gi * ocg * p..], p, 1),
+                );
+            }
+            if !g.pointwise() {
+                col2im(g, &cols, gxi);
+            }
+        }
+    });
+    gx
+}
+
+/// The weight gradient on raw buffers: `x` (N,C,H,W), `gy` (N,OC,OH,OW) -> (OC,C/g,kh,kw).
+fn backward_weight(g: &Geom, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec<f32> {
+    let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let img_in = g.c * g.h * g.w;
+    let img_out = g.oc * p;
+    let chunk = par_chunk_len(g.n);
+    let n_chunks = g.n.div_ceil(chunk);
+    let partials: Vec<Vec<f32>> = (0..n_chunks)
+        .into_par_iter()
+        .map(|ci| {
+            let mut gw = vec![0f32; g.oc * kg];
+            let mut cols = if g.pointwise() || kept.is_some() { Vec::new() } else { vec![0f32; g.groups * kg * p] };
+            for (j, i) in (ci * chunk..((ci + 1) * chunk).min(g.n)).enumerate() {
+                let xi = &x[i * img_in..(i + 1) * img_in];
+                let img_cols = g.groups * kg * p;
+                let cols: &[f32] = if g.pointwise() {
+                    xi
+                } else if let Some(k) = kept {
+                    &k[i * img_cols..(i + 1) * img_cols]
+                } else {
+                    im2col(g, xi, &mut cols);
+                    &cols
+                };
+                let gyi = &gy[i * img_out..(i + 1) * img_out];
+                for gi in 0..g.groups {
+                    // gw_g (ocg x kg) += gy_g (ocg x P) @ cols_g^T (P x kg)
+                    gemm_f32(
+                        ocg,
+                        kg,
+                        p,
+                        &mut gw[gi * ocg * kg..],
+                        kg,
+                        j > 0,
+                        (&gyi[gi * ocg * p..], p, 1),
+                        (&cols[gi * kg * p..], 1, p),
+                    );
+                }
+            }
+            gw
+        })
+        .collect();
+    let mut iter = partials.into_iter();
+    let mut total = iter.next().unwrap_or_else(|| vec![0f32; g.oc * kg]);
+    for part in iter {
+        for (t, v) in total.iter_mut().zip(&part) {
+            *t += v;
+        }
+    }
+    total
+}
+
+/// The bias gradient: `gy` (N,OC,OH,OW) summed over N, OH and OW.
+fn backward_bias(g: &Geom, gy: &[f32]) -> Vec<f32> {
+    let p = g.p();
+    let mut gb = vec![0f64; g.oc];
+    for img in gy.chunks(g.oc * p) {
+        for (acc, row) in gb.iter_mut().zip(img.chunks(p)) {
+            *acc += row.iter().sum::<f32>() as f64;
+        }
+    }
+    gb.into_iter().map(|v| v as f32).collect()
+}
+
+/// The forward custom op; with two arguments (x, w) it has no bias, with three (x, w, b) it has. With
+/// `keep_cols` (the kernel needs a gradient) the forward pass keeps its im2col matrices for the weight
+/// gradient, which takes them (once; a second backward pass recomputes them).
+struct Conv2dOp {
+    g: Geom,
+    keep_cols: bool,
+    cols: Mutex<Option<Vec<f32>>>,
+}
+
+impl Conv2dOp {
+    fn out_shape(&self) -> Shape {
+        Shape::from((self.g.n, self.g.oc, self.g.oh, self.g.ow))
+    }
+
+    fn run(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> (CpuStorage, Shape) {
+        let (y, cols) = forward(&self.g, x, w, b, self.keep_cols);
+        if let Ok(mut cell) = self.cols.lock() {
+            *cell = cols;
+        }
+        (CpuStorage::F32(y), self.out_shape())
+    }
+
+    fn grads(&self, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
+        let gy = gy.contiguous()?;
+        let gx = if x.track_op() { Some(gy.apply_op2_no_bwd(w, &Conv2dBwdInput { g: self.g })?) } else { None };
+        let gw = if w.track_op() {
+            let cols = self.cols.lock().ok().and_then(|mut c| c.take());
+            Some(x.apply_op2_no_bwd(&gy, &Conv2dBwdWeight { g: self.g, cols })?)
+        } else {
+            None
+        };
+        Ok((gx, gw, gy))
+    }
+}
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(s1, l1, "conv2d input")?;
+        let w = cpu_f32(s2, l2, "conv2d kernel")?;
+        Ok(self.run(x, w, None))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, _) = self.grads(x, w, gy)?;
+        Ok((gx, gw))
+    }
+}
+
+impl CustomOp3 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(s1, l1, "conv2d input")?;
+        let w = cpu_f32(s2, l2, "conv2d kernel")?;
+        let b = cpu_f32(s3, l3, "conv2d bias")?;
+        Ok(self.run(x, w, Some(b)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, gy) = self.grads(x, w, gy)?;
+        let gb = if b.track_op() { Some(gy.apply_op1_no_bwd(&Conv2dBwdBias { g: self.g })?) } else { None };
+        Ok((gx, gw, gb))
+    }
+}
+
+struct Conv2dBwdInput {
+    g: Geom,
+}
+
+impl CustomOp2 for Conv2dBwdInput {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d-bwd-input"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let gy = cpu_f32(s1, l1, "conv2d output gradient")?;
+        let w = cpu_f32(s2, l2, "conv2d kernel")?;
+        let g = &self.g;
+        Ok((CpuStorage::F32(backward_input(g, gy, w)), Shape::from((g.n, g.c, g.h, g.w))))
+    }
+}
+
+struct Conv2dBwdWeight {
+    g: Geom,
+    cols: Option<Vec<f32>>,
+}
+
+impl CustomOp2 for Conv2dBwdWeight {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d-bwd-weight"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_f32(s1, l1, "conv2d input")?;
+        let gy = cpu_f32(s2, l2, "conv2d output gradient")?;
+        let g = &self.g;
+        Ok((
+            CpuStorage::F32(backward_weight(g, x, gy, self.cols.as_deref())),
+            Shape::from((g.oc, g.c / g.groups, g.kh, g.kw)),
+        ))
+    }
+}
+
+struct Conv2dBwdBias {
+    g: Geom,
+}
+
+impl CustomOp1 for Conv2dBwdBias {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d-bwd-bias"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let gy = cpu_f32(s, l, "conv2d output gradient")?;
+        Ok((CpuStorage::F32(backward_bias(&self.g, gy)), Shape::from(self.g.oc)))
+    }
+}
+
+/// 2-D convolution of `x` (N,C,H,W) with kernel `w` (OC,C/groups,kh,kw) and an optional bias (OC),
+/// differentiable in all three. f32 tensors on the CPU use cogmap's fast ops; anything else falls
+/// back to candle's own convolution.
+pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig) -> Result<Tensor> {
+    let g = Geom::new(x, w, cfg)?;
+    if let Some(b) = b
+        && b.dims() != [g.oc]
+    {
+        bail!("conv2d: bias of shape {:?} for {} output channels", b.dims(), g.oc);
+    }
+    let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
+    if !fast {
+        let y = x.conv2d(w, cfg.padding, cfg.stride, cfg.dilation, cfg.groups)?;
+        return match b {
+            Some(b) => y.broadcast_add(&b.reshape((1, g.oc, 1, 1))?),
+            None => Ok(y),
+        };
+    }
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let op = Conv2dOp { g, keep_cols: w.track_op(), cols: Mutex::new(None) };
+    match b {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
+        None => x.apply_op2(&w, op),
+    }
+}
+
+/// A 2-D convolution layer (kernel and optional bias) on cogmap's fast ops; the drop-in for
+/// `candle_nn::Conv2d` used by every network of `cogmap-models`.
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: Conv2dConfig,
+}
+
+impl Conv2d {
+    /// A layer from existing tensors.
+    pub fn new(weight: Tensor, bias: Option<Tensor>, cfg: Conv2dConfig) -> Self {
+        Self { weight, bias, cfg }
+    }
+
+    /// A square `kernel` x `kernel` layer whose parameters `weight` (and `bias`) come from `vb`,
+    /// initialised like `candle_nn::conv2d` (Kaiming-normal kernel, uniform bias in +-1/sqrt(fan_in)).
+    pub fn load(
+        vb: VarBuilder,
+        in_channels: usize,
+        out_channels: usize,
+        kernel: usize,
+        bias: bool,
+        cfg: Conv2dConfig,
+    ) -> Result<Self> {
+        if cfg.groups == 0 || !in_channels.is_multiple_of(cfg.groups) {
+            bail!("conv2d: {in_channels} input channels are not divisible into {} groups", cfg.groups);
+        }
+        let cg = in_channels / cfg.groups;
+        let weight =
+            vb.get_with_hints((out_channels, cg, kernel, kernel), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let bias = if bias {
+            let bound = 1. / ((cg * kernel * kernel) as f64).sqrt();
+            Some(vb.get_with_hints(out_channels, "bias", Init::Uniform { lo: -bound, up: bound })?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias, cfg })
+    }
+
+    /// The kernel (OC, C/groups, kh, kw).
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The bias (OC), if any.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
+    /// The stride, padding, dilation and groups.
+    pub fn config(&self) -> Conv2dConfig {
+        self.cfg
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        conv2d(x, &self.weight, self.bias.as_ref(), self.cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    pub(crate) fn randn(rng: &mut ChaCha8Rng, dims: &[usize]) -> Tensor {
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    fn max_abs(a: &Tensor) -> f32 {
+        a.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    /// (n, c, h, w, oc, k, stride, padding, dilation, groups)
+    type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, usize);
+
+    const CASES: [Case; 8] = [
+        (2, 3, 9, 7, 4, 3, 1, 1, 1, 1),
+        (3, 4, 10, 10, 6, 3, 2, 1, 1, 1),
+        (1, 3, 8, 9, 5, 3, 1, 2, 2, 1),
+        (2, 4, 7, 7, 4, 1, 1, 0, 1, 1),
+        (3, 2, 13, 10, 3, 5, 3, 2, 1, 1),
+        (1, 2, 5, 5, 3, 2, 2, 0, 1, 1),
+        (2, 3, 12, 12, 4, 3, 2, 2, 2, 1),
+        (5, 8, 16, 16, 16, 3, 2, 1, 1, 1),
+    ];
+
+    #[test]
+    fn forward_and_backward_match_candle() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for &(n, c, h, w, oc, k, stride, padding, dilation, groups) in &CASES {
+            let cfg = Conv2dConfig { padding, stride, dilation, groups };
+            let x = Var::from_tensor(&randn(&mut rng, &[n, c, h, w])).unwrap();
+            let wt = Var::from_tensor(&randn(&mut rng, &[oc, c / groups, k, k])).unwrap();
+            let b = Var::from_tensor(&randn(&mut rng, &[oc])).unwrap();
+            let ours = conv2d(&x, &wt, Some(&b), cfg).unwrap();
+            let theirs = x
+                .conv2d(&wt, padding, stride, dilation, groups)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
+                .unwrap();
+            assert!(max_abs(&theirs) > 0.1, "case {cfg:?} is degenerate");
+            assert!(max_abs_diff(&ours, &theirs) < 1e-4, "forward differs for {cfg:?}");
+            let r = randn(&mut rng, ours.dims());
+            let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_theirs = (&theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, v) in [("x", x.as_tensor()), ("w", wt.as_tensor()), ("b", b.as_tensor())] {
+                let a = g_ours.get(v).unwrap();
+                let e = g_theirs.get(v).unwrap();
+                assert!(max_abs(e) > 0.1, "gradient of {name} is degenerate for {cfg:?}");
+                let d = max_abs_diff(a, e);
+                assert!(d < 1e-3 * (1.0 + max_abs(e)), "grad {name} differs by {d} for {cfg:?}");
+            }
+        }
+    }
+
+    /// sum(conv(x, w) * r) in f64, for the finite differences.
+    fn probe(x: &Tensor, w: &Tensor, b: &Tensor, r: &Tensor, cfg: Conv2dConfig) -> f64 {
+        let y = conv2d(x, w, Some(b), cfg).unwrap().to_dtype(DType::F64).unwrap();
+        (y * r).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    fn perturbed(t: &Tensor, i: usize, delta: f32) -> Tensor {
+        let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v[i] += delta;
+        Tensor::from_vec(v, t.dims(), t.device()).unwrap()
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        // (n, c, h, w, oc, k, stride, padding, dilation, groups), grouped ones included.
+        // candle's own backward fails on the last one (its transposed convolution returns 11x5 for an
+        // 11x6 input), so it is checked here only.
+        let cases = [
+            (1, 2, 5, 6, 3, 3, 1, 1, 1, 1),
+            (1, 2, 11, 6, 2, 5, 3, 2, 1, 1),
+            (2, 2, 7, 7, 2, 3, 2, 1, 2, 1),
+            (1, 4, 6, 5, 4, 3, 1, 1, 1, 2),
+            // dilation and padding wider than the input: whole kernel columns fall in the padding
+            (1, 2, 2, 2, 2, 3, 1, 3, 3, 1),
+        ];
+        for (n, c, h, w, oc, k, stride, padding, dilation, groups) in cases {
+            let cfg = Conv2dConfig { padding, stride, dilation, groups };
+            let x = Var::from_tensor(&randn(&mut rng, &[n, c, h, w])).unwrap();
+            let wt = Var::from_tensor(&randn(&mut rng, &[oc, c / groups, k, k])).unwrap();
+            let b = Var::from_tensor(&randn(&mut rng, &[oc])).unwrap();
+            let y = conv2d(&x, &wt, Some(&b), cfg).unwrap();
+            let r = randn(&mut rng, y.dims());
+            let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let r64 = r.to_dtype(DType::F64).unwrap();
+            let eps = 0.05f32;
+            for which in 0..3 {
+                let t = [x.as_tensor(), wt.as_tensor(), b.as_tensor()][which];
+                let analytic = grads.get(t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(analytic.iter().any(|v| v.abs() > 0.1));
+                for (i, &a) in analytic.iter().enumerate() {
+                    let f = |d: f32| {
+                        let mut ts = [x.as_tensor().clone(), wt.as_tensor().clone(), b.as_tensor().clone()];
+                        ts[which] = perturbed(t, i, d);
+                        probe(&ts[0], &ts[1], &ts[2], &r64, cfg)
+                    };
+                    let numeric = (f(eps) - f(-eps)) / (2.0 * eps as f64);
+                    assert!(
+                        (numeric - a as f64).abs() < 2e-3 * (1.0 + numeric.abs()),
+                        "arg {which} index {i} of {cfg:?}: {a} vs {numeric}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn input_without_gradient_is_skipped_and_shapes_are_checked() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x = randn(&mut rng, &[2, 3, 8, 8]);
+        let w = Var::from_tensor(&randn(&mut rng, &[4, 3, 3, 3])).unwrap();
+        let y = conv2d(&x, &w, None, Conv2dConfig { padding: 1, ..Default::default() }).unwrap();
+        assert_eq!(y.dims(), [2, 4, 8, 8]);
+        let grads = y.sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(&x).is_none());
+        assert_eq!(grads.get(&w).unwrap().dims(), [4, 3, 3, 3]);
+        assert!(conv2d(&x, &randn(&mut rng, &[4, 2, 3, 3]), None, Conv2dConfig::default()).is_err());
+        assert!(conv2d(&x, &w, Some(&randn(&mut rng, &[3])), Conv2dConfig::default()).is_err());
+        assert!(conv2d(&x, &randn(&mut rng, &[4, 3, 9, 9]), None, Conv2dConfig::default()).is_err());
+    }
+
+    #[test]
+    fn f64_falls_back_to_candle() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let x = randn(&mut rng, &[1, 2, 6, 6]);
+        let w = randn(&mut rng, &[3, 2, 3, 3]);
+        let cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let y32 = conv2d(&x, &w, None, cfg).unwrap();
+        let y64 = conv2d(&x.to_dtype(DType::F64).unwrap(), &w.to_dtype(DType::F64).unwrap(), None, cfg).unwrap();
+        assert_eq!(y64.dtype(), DType::F64);
+        assert!(max_abs_diff(&y32, &y64.to_dtype(DType::F32).unwrap()) < 1e-5);
+    }
+}

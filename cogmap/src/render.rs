@@ -11,7 +11,7 @@ use cogmap_env::episode::{EpisodeConfig, GoalKind, World};
 use cogmap_env::house::House;
 use cogmap_env::nav::State;
 use cogmap_env::procgen::{Split, generate, generate_split};
-use cogmap_env::render::{Camera, Frame, Pose, Renderer};
+use cogmap_env::render::{Camera, Frame, Pose};
 use cogmap_env::topdown::{MapSpec, SEMANTIC_SCALES, free_space_map, semantic_map};
 use cogmap_env::{category, viz};
 
@@ -95,11 +95,10 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         .context("starting an episode in the house")?;
     let start = env.state();
     let target = env.target();
-    let renderer = Renderer::new(world.scene().clone(), camera);
     let (w, h) = (camera.width, camera.height);
 
     let mut views: [Frame; 4] = std::array::from_fn(|_| Frame::new(w, h));
-    renderer.render_cross_views(start, &mut views);
+    env.render_views(&mut views);
     for (name, f) in ["front", "right", "back", "left"].iter().zip(&views) {
         save(&viz::upscale(&viz::rgb_image(w, h, &f.rgb), zoom), &args.out.join(format!("{name}_rgb.png")))?;
         save(&viz::upscale(&viz::depth_image(w, h, &f.depth, 8.0), zoom), &args.out.join(format!("{name}_depth.png")))?;

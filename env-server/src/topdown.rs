@@ -37,10 +37,11 @@ impl MapSpec {
         Ok(())
     }
 
-    /// The world point of a sub-cell sample: `(fi, fj)` in cell units from the map's top-left.
+    /// The world point of a sub-cell sample: `(fi, fj)` in cell units from the map's top-left;
+    /// `axes` is `pose.axes()`, computed once per map.
     #[inline]
-    fn world(&self, pose: &Pose, fi: f32, fj: f32) -> [f32; 2] {
-        let (fwd, right) = pose.axes();
+    fn world(&self, pose: &Pose, axes: ([f32; 2], [f32; 2]), fi: f32, fj: f32) -> [f32; 2] {
+        let (fwd, right) = axes;
         let cs = self.extent / self.cells as f32;
         let half = self.cells as f32 / 2.0;
         let ahead = (half - fi) * cs;
@@ -71,9 +72,10 @@ fn boxes_at(scene: &Scene, p: [f32; 2], mut f: impl FnMut(usize)) {
 /// centre lies outside every room or under any wall or object that rises above rug height.
 pub fn free_space_map(scene: &Scene, pose: Pose, spec: MapSpec, out: &mut [u8]) {
     let n = spec.cells;
+    let axes = pose.axes();
     for i in 0..n {
         for j in 0..n {
-            let p = spec.world(&pose, i as f32 + 0.5, j as f32 + 0.5);
+            let p = spec.world(&pose, axes, i as f32 + 0.5, j as f32 + 0.5);
             let mut occupied = scene.room_index(p[0], p[1]) == NO_ROOM;
             if !occupied {
                 boxes_at(scene, p, |bi| {
@@ -96,12 +98,13 @@ pub fn semantic_map(scene: &Scene, pose: Pose, spec: MapSpec, out: &mut [u8]) {
     let k = num_classes();
     let len = (n * n * k).min(out.len());
     out[..len].fill(0);
+    let axes = pose.axes();
     for i in 0..n {
         for j in 0..n {
             let base = (i * n + j) * k;
             let Some(cell) = out.get_mut(base..base + k) else { continue };
             for (si, sj) in [(0.25, 0.25), (0.25, 0.75), (0.75, 0.25), (0.75, 0.75)] {
-                let p = spec.world(&pose, i as f32 + si, j as f32 + sj);
+                let p = spec.world(&pose, axes, i as f32 + si, j as f32 + sj);
                 let mut floor_seen = scene.room_index(p[0], p[1]) != NO_ROOM;
                 boxes_at(scene, p, |bi| {
                     let b = &scene.boxes[bi];

@@ -35,6 +35,20 @@ pub struct ServiceInfo {
     pub version: String,
 }
 
+impl From<pb::ServerInfo> for ServiceInfo {
+    fn from(i: pb::ServerInfo) -> ServiceInfo {
+        ServiceInfo {
+            max_envs: i.max_envs,
+            active_envs: i.active_envs,
+            num_classes: i.num_classes,
+            class_names: i.class_names,
+            ipc_service: Some(i.ipc_service).filter(|s| !s.is_empty()),
+            threads: i.threads,
+            version: i.version,
+        }
+    }
+}
+
 /// Why a client request failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -269,15 +283,6 @@ impl EnvClient for GrpcEnvClient {
     }
 
     async fn info(&mut self) -> Result<ServiceInfo, ClientError> {
-        let i = self.rpc.info(pb::InfoRequest {}).await?.into_inner();
-        Ok(ServiceInfo {
-            max_envs: i.max_envs,
-            active_envs: i.active_envs,
-            num_classes: i.num_classes,
-            class_names: i.class_names,
-            ipc_service: Some(i.ipc_service).filter(|s| !s.is_empty()),
-            threads: i.threads,
-            version: i.version,
-        })
+        Ok(self.rpc.info(pb::InfoRequest {}).await?.into_inner().into())
     }
 }

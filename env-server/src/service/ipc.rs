@@ -1265,16 +1265,7 @@ impl EnvClient for IpcEnvClient {
     }
 
     async fn info(&mut self) -> Result<ServiceInfo, ClientError> {
-        let i = run_blocking(|| self.info_blocking())?;
-        Ok(ServiceInfo {
-            max_envs: i.max_envs,
-            active_envs: i.active_envs,
-            num_classes: i.num_classes,
-            class_names: i.class_names,
-            ipc_service: Some(i.ipc_service).filter(|s| !s.is_empty()),
-            threads: i.threads,
-            version: i.version,
-        })
+        Ok(run_blocking(|| self.info_blocking())?.into())
     }
 }
 

@@ -30,10 +30,14 @@ enum BenchWhat {
     /// The simulator and the EnvService: frames/s and steps/s on one core, and steps/s through
     /// gRPC on loopback and through iceoryx2 shared memory (batches of 16 environments, 4 views).
     Env(EnvBenchArgs),
-    /// The networks' CPU training machinery: one training step of the reference net of
-    /// `shared/bench/torch_conv_step.py` (batch 32x3x64x64, AdamW), with cogmap's ops and with
-    /// stock candle side by side.
+    /// The networks on the CPU: forward and forward+backward samples/s of every network at its
+    /// default size (batch 32) on one thread and on all cores, and one training step of the
+    /// reference net of `shared/bench/torch_conv_step.py` (batch 32x3x64x64, AdamW) with cogmap's
+    /// ops and with stock candle side by side.
     Models(ModelsBenchArgs),
+    /// Trajectory-chunk transport between an actor (this process) and a learner (a child
+    /// process): MB/s, chunks/s and acknowledgement latency through iceoryx2 and gRPC on loopback.
+    Transport(TransportBenchArgs),
 }
 
 /// Arguments of `cogmap bench models`.
@@ -51,6 +55,15 @@ pub struct ModelsBenchArgs {
     /// Skip the stock-candle side of the comparison (it is ~5x slower).
     #[arg(long)]
     no_stock: bool,
+    /// Samples per batch of the per-network throughput runs.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed passes per network and thread count (after one warm-up); medians are reported.
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+    /// Skip the per-network throughput runs (only the reference net).
+    #[arg(long)]
+    no_networks: bool,
 }
 
 /// Arguments of `cogmap bench env`.
@@ -78,6 +91,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     match args.what {
         BenchWhat::Env(a) => bench_env(a),
         BenchWhat::Models(a) => bench_models(a),
+        BenchWhat::Transport(a) => bench_transport(a),
     }
 }
 
@@ -267,8 +281,34 @@ fn bench_ipc(pool: Arc<EnvPool>, houses: &[HouseSource], spec: &ObsSpec, batches
 }
 
 fn bench_models(args: ModelsBenchArgs) -> anyhow::Result<()> {
-    use cogmap_models::bench::{RefImpl, reference_step_with};
+    use cogmap_models::bench::{NetKind, RefImpl, network_throughput, reference_step_with};
     let threads = args.threads.unwrap_or_else(rayon::current_num_threads).max(1);
+    let mut networks = serde_json::Map::new();
+    if !args.no_networks {
+        let mut counts = vec![1];
+        if threads > 1 {
+            counts.push(threads);
+        }
+        for net in NetKind::ALL {
+            let mut entry = serde_json::Map::new();
+            for &t in &counts {
+                let r = network_throughput(net, t, args.batch, args.iters)
+                    .with_context(|| format!("timing the {} on {t} threads", net.name()))?;
+                eprintln!(
+                    "{:<9} {} params, {t} thread(s), batch {}: forward {:>8.1} samples/s, forward+backward {:>8.1} samples/s",
+                    net.name(),
+                    r.parameters,
+                    r.batch,
+                    r.forward_samples_per_sec,
+                    r.train_samples_per_sec
+                );
+                entry.insert("parameters".into(), r.parameters.into());
+                entry.insert(format!("forward_samples_per_sec_{t}t"), r.forward_samples_per_sec.into());
+                entry.insert(format!("train_samples_per_sec_{t}t"), r.train_samples_per_sec.into());
+            }
+            networks.insert(net.name().into(), entry.into());
+        }
+    }
     let ours = reference_step_with(RefImpl::Cogmap, threads, args.steps).context("timing the reference net")?;
     eprintln!(
         "reference net, cogmap ops, {threads} threads: forward {:.1} ms, backward {:.1} ms, optimizer {:.2} ms, total {:.1} ms",
@@ -290,10 +330,212 @@ fn bench_models(args: ModelsBenchArgs) -> anyhow::Result<()> {
         "stock_candle_reference_step_ms": stock.as_ref().map(|t| t.total_ms),
         "threads": threads,
         "steps": args.steps,
+        "batch": args.batch,
+        "networks": networks,
     });
     if !args.json {
         eprintln!("{}", serde_json::to_string_pretty(&json).context("encoding results")?);
     }
     println!("{json}");
+    Ok(())
+}
+
+/// Arguments of `cogmap bench transport`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct TransportBenchArgs {
+    /// Print only the JSON line on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Chunk payload sizes in bytes (1 MiB is always measured: the headline figures use it).
+    #[arg(long, value_delimiter = ',', default_value = "65536,1048576,4194304")]
+    chunk_sizes: Vec<usize>,
+    /// Seconds of back-to-back sends per transport and size (plus a short warm-up and the
+    /// one-chunk-at-a-time round trips).
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Unacknowledged chunks an actor keeps in flight.
+    #[arg(long, default_value_t = 4)]
+    window: usize,
+    /// One-chunk-at-a-time round trips per size for the latency figures.
+    #[arg(long, default_value_t = 200)]
+    rtt_samples: usize,
+    /// Internal: run as the draining learner child ("ipc" or "grpc").
+    #[arg(long, hide = true)]
+    learner_child: Option<String>,
+    /// Internal: the child's iceoryx2 service name or TCP address to bind.
+    #[arg(long, hide = true)]
+    endpoint: Option<String>,
+}
+
+/// The learner side of `bench transport`, run in a child process: serves, prints `READY <endpoint>`,
+/// drains chunks until its stdin closes, then prints `DRAINED <chunks> <bytes> <out of order>`.
+fn transport_child(kind: &str, args: &TransportBenchArgs) -> anyhow::Result<()> {
+    use cogmap_link::bench::{Transport, run_learner};
+    use std::io::{Read, Write};
+    let transport = match kind {
+        "ipc" => Transport::Ipc,
+        "grpc" => Transport::Grpc,
+        other => anyhow::bail!("unknown transport {other:?} (expected ipc or grpc)"),
+    };
+    let endpoint = args.endpoint.clone().context("--learner-child needs --endpoint")?;
+    let drained = run_learner(
+        transport,
+        &endpoint,
+        args.window,
+        2 * args.window.max(1),
+        |at| {
+            println!("READY {at}");
+            let _ = std::io::stdout().flush();
+        },
+        || {
+            let mut sink = Vec::new();
+            let _ = std::io::stdin().read_to_end(&mut sink);
+        },
+    )
+    .with_context(|| format!("running the {kind} learner at {endpoint}"))?;
+    println!("DRAINED {} {} {}", drained.chunks, drained.bytes, drained.out_of_order);
+    Ok(())
+}
+
+fn bench_transport(args: TransportBenchArgs) -> anyhow::Result<()> {
+    use cogmap_link::bench::{BenchSink, Figures, Transport, measure};
+    use cogmap_link::grpc::{GrpcChunkSink, GrpcSinkConfig};
+    use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig};
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+
+    if let Some(kind) = &args.learner_child {
+        return transport_child(kind, &args);
+    }
+    const MIB: usize = 1 << 20;
+    let mut sizes: Vec<usize> = args.chunk_sizes.iter().copied().filter(|&s| s > 0).collect();
+    if !sizes.contains(&MIB) {
+        sizes.push(MIB);
+    }
+    sizes.sort_unstable();
+    sizes.dedup();
+    let largest = sizes.last().copied().unwrap_or(MIB);
+    let exe = std::env::current_exe().context("locating the cogmap executable")?;
+    let pb = bar(2 * sizes.len(), "transport (size)");
+    let mut results: Vec<(Transport, Vec<Figures>)> = Vec::new();
+    for transport in [Transport::Ipc, Transport::Grpc] {
+        let endpoint = match transport {
+            Transport::Ipc => format!("cogmap-bench-transport-{}", std::process::id()),
+            Transport::Grpc => "127.0.0.1:0".to_string(),
+        };
+        let mut child = Command::new(&exe)
+            .args(["bench", "transport", "--learner-child", transport.name(), "--endpoint", &endpoint])
+            .args(["--window", &args.window.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("starting the learner child process")?;
+        let stdout = child.stdout.take().context("the child's stdout")?;
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        let ready = lines.next().context("the learner child exited before it was ready")??;
+        let at = ready.strip_prefix("READY ").with_context(|| format!("unexpected line from the child: {ready}"))?;
+        let mut sink: Box<dyn BenchSink> = match transport {
+            Transport::Ipc => {
+                let config = IpcSinkConfig {
+                    actor_id: 1,
+                    window: args.window,
+                    initial_chunk_bytes: largest,
+                    ..Default::default()
+                };
+                Box::new(IpcChunkSink::connect(at, config).context("connecting to the iceoryx2 learner")?)
+            }
+            Transport::Grpc => {
+                let config = GrpcSinkConfig { actor_id: 1, window: args.window, ..Default::default() };
+                Box::new(GrpcChunkSink::connect(at, config).context("connecting to the gRPC learner")?)
+            }
+        };
+        let mut figures = Vec::new();
+        let mut sent = 0u64;
+        for &size in &sizes {
+            pb.set_message(format!("{} {} KiB", transport.name(), size / 1024));
+            let (f, bytes) = measure(sink.as_mut(), size, args.seconds, args.rtt_samples)
+                .with_context(|| format!("measuring {} at {size} bytes", transport.name()))?;
+            sent += bytes;
+            pb.suspend(|| {
+                eprintln!(
+                    "{:>4} {:>8} B: {:>8.0} MB/s {:>9.0} chunks/s  ack p50 {:>8.1} us p99 {:>8.1} us  rtt p50 {:>8.1} us p99 {:>8.1} us",
+                    transport.name(),
+                    size,
+                    f.mb_per_sec,
+                    f.chunks_per_sec,
+                    f.ack_p50_us,
+                    f.ack_p99_us,
+                    f.rtt_p50_us,
+                    f.rtt_p99_us
+                )
+            });
+            figures.push(f);
+            pb.inc(1);
+        }
+        drop(sink);
+        drop(child.stdin.take());
+        let done = lines.next().context("the learner child exited without its totals")??;
+        let status = child.wait().context("waiting for the learner child")?;
+        anyhow::ensure!(status.success(), "the {} learner child failed: {status}", transport.name());
+        let totals: Vec<u64> = done
+            .strip_prefix("DRAINED ")
+            .with_context(|| format!("unexpected line from the child: {done}"))?
+            .split(' ')
+            .map(str::parse)
+            .collect::<Result<_, _>>()
+            .context("parsing the child's totals")?;
+        anyhow::ensure!(
+            totals.len() == 3 && totals[1] == sent && totals[2] == 0,
+            "{}: sent {sent} bytes but the learner drained {:?} (chunks, bytes, out of order)",
+            transport.name(),
+            totals
+        );
+        results.push((transport, figures));
+    }
+    pb.finish_and_clear();
+
+    let at_mib = |t: Transport| {
+        results
+            .iter()
+            .find(|(tr, _)| *tr == t)
+            .and_then(|(_, f)| f.iter().find(|f| f.chunk_bytes == MIB))
+            .map_or(0.0, |f| f.mb_per_sec)
+    };
+    let (ipc, grpc) = (at_mib(Transport::Ipc), at_mib(Transport::Grpc));
+    let round = |v: f64| if v.is_finite() { (v * 10.0).round() / 10.0 } else { -1.0 };
+    let mut summary = serde_json::json!({
+        "ipc_mb_per_sec": ipc.round(),
+        "grpc_mb_per_sec": grpc.round(),
+        "ipc_over_grpc": (ipc / grpc * 100.0).round() / 100.0,
+        "chunk_sizes": sizes,
+        "window": args.window,
+        "seconds": args.seconds,
+        "between_processes": true,
+        "mb": "10^6 bytes",
+    });
+    for (transport, figures) in &results {
+        let per_size: Vec<_> = figures
+            .iter()
+            .map(|f| {
+                serde_json::json!({
+                    "chunk_bytes": f.chunk_bytes,
+                    "mb_per_sec": f.mb_per_sec.round(),
+                    "chunks_per_sec": f.chunks_per_sec.round(),
+                    "chunks": f.chunks,
+                    "ack_p50_us": round(f.ack_p50_us),
+                    "ack_p99_us": round(f.ack_p99_us),
+                    "rtt_p50_us": round(f.rtt_p50_us),
+                    "rtt_p99_us": round(f.rtt_p99_us),
+                    "rtt_samples": f.rtt_samples,
+                })
+            })
+            .collect();
+        summary[transport.name()] = serde_json::Value::Array(per_size);
+    }
+    if !args.json {
+        eprintln!("ipc_mb_per_sec: {ipc:.0}, grpc_mb_per_sec: {grpc:.0} (1 MiB chunks, {:.1}x)", ipc / grpc);
+    }
+    println!("{summary}");
     Ok(())
 }

@@ -1,8 +1,13 @@
 //! `cogmap`: one command line for every role of the system.
 
+mod actor;
 mod bench;
+mod dataset;
+mod learner;
+mod pretrain;
 mod render;
 mod serve;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -24,6 +29,16 @@ enum Command {
     EnvClient(serve::EnvClientArgs),
     /// Run a fixed benchmark workload and print its figures as JSON.
     Bench(bench::BenchArgs),
+    /// Sample a supervised dataset (mapper, segmenter or planner) from simulator houses into shards.
+    Dataset(dataset::DatasetArgs),
+    /// Train the mapper, segmenter or planner on a dataset (or a whole preset pipeline).
+    Pretrain(pretrain::PretrainArgs),
+    /// Serve the chunk channel and weight broadcast and apply A3C updates (checkpoints, metrics).
+    Learner(learner::LearnerArgs),
+    /// Drive a batch of environments with the learner's policy and stream chunks to it.
+    Actor(actor::ActorArgs),
+    /// Start a learner and actors on this host, train, evaluate on new houses, write a summary.
+    Train(train::TrainArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,6 +63,11 @@ fn main() -> anyhow::Result<()> {
         Command::EnvServer(args) => runtime()?.block_on(serve::run_env_server(args)),
         Command::EnvClient(args) => runtime()?.block_on(serve::run_env_client(args)),
         Command::Bench(args) => bench::run(args),
+        Command::Dataset(args) => dataset::run(args),
+        Command::Pretrain(args) => pretrain::run_pretrain(args),
+        Command::Learner(args) => learner::run_learner(args),
+        Command::Actor(args) => actor::run_actor(args),
+        Command::Train(args) => train::run_train(args),
     }
 }
 

@@ -1,4 +1,5 @@
-//! Timing of the reference net's training step, the same net and batch as `shared/bench/torch_conv_step.py`,
+//! Timings for `cogmap bench models`: every network's samples per second at its default size, and
+//! the reference net's training step, the same net and batch as `shared/bench/torch_conv_step.py`,
 //! so that cogmap's ops, candle's stock ops and PyTorch can be compared side by side.
 //!
 //! The net (batch x: 32x3x64x64, target: 32x64): conv 3->32 k3 s2 p1 + BatchNorm(32, training) + relu,
@@ -208,6 +209,190 @@ pub fn reference_step(threads: usize, steps: usize) -> Result<ReferenceTiming, B
     reference_step_with(RefImpl::Cogmap, threads, steps)
 }
 
+/// The networks `cogmap bench models` times at their default sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NetKind {
+    /// [`crate::nets::Mapper`]: 4 cross views of 64 x 64 to a 32 x 32 map.
+    Mapper,
+    /// [`crate::nets::Segmenter`]: a 64 x 64 image to 39 class logits per pixel.
+    Segmenter,
+    /// [`crate::nets::Policy`], the thesis's variant (free-space map + target mask).
+    Policy,
+    /// [`crate::nets::Planner`] with its default (target-gated) fuser and 3 scales.
+    Planner,
+}
+
+impl NetKind {
+    /// Every network, in the order they are reported.
+    pub const ALL: [NetKind; 4] = [NetKind::Mapper, NetKind::Segmenter, NetKind::Policy, NetKind::Planner];
+
+    /// The name used in JSON keys.
+    pub fn name(self) -> &'static str {
+        match self {
+            NetKind::Mapper => "mapper",
+            NetKind::Segmenter => "segmenter",
+            NetKind::Policy => "policy",
+            NetKind::Planner => "planner",
+        }
+    }
+}
+
+/// Samples per second of one network: inference forward passes, and forward + loss + backward.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct NetThroughput {
+    /// The network.
+    pub net: NetKind,
+    /// Rayon threads.
+    pub threads: usize,
+    /// Samples per batch.
+    pub batch: usize,
+    /// Parameters of the network.
+    pub parameters: usize,
+    /// Samples per second of the inference forward pass (batch norm in evaluation mode).
+    pub forward_samples_per_sec: f64,
+    /// Samples per second of a training forward pass, its loss and the backward pass.
+    pub train_samples_per_sec: f64,
+}
+
+/// One network at its default size with a random batch and a loss to differentiate.
+struct NetCase {
+    vars: Vec<Var>,
+    run: Box<dyn Fn(bool) -> candle_core::Result<Tensor>>,
+}
+
+fn uniform(rng: &mut ChaCha8Rng, dims: &[usize]) -> candle_core::Result<Tensor> {
+    let n: usize = dims.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..1.0)).collect();
+    Tensor::from_vec(v, dims, &Device::Cpu)
+}
+
+fn labels(rng: &mut ChaCha8Rng, n: usize, classes: usize, dims: &[usize]) -> candle_core::Result<Tensor> {
+    let v: Vec<u32> = (0..n).map(|_| rng.random_range(0..classes as u32)).collect();
+    Tensor::from_vec(v, dims, &Device::Cpu)
+}
+
+fn net_case(net: NetKind, batch: usize, seed: u64) -> Result<NetCase, BenchError> {
+    use crate::loss::{class_cross_entropy, pixel_cross_entropy};
+    use crate::nets::{
+        Mapper, MapperConfig, Model, Planner, PlannerConfig, PlannerInput, Policy, PolicyConfig, PolicyInput,
+        Segmenter, SegmenterConfig, one_hot,
+    };
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let err = |e: crate::nets::NetError| BenchError::Candle(candle_core::Error::Msg(e.to_string()));
+    let vars_of = |vm: &candle_nn::VarMap| vm.all_vars();
+    Ok(match net {
+        NetKind::Mapper => {
+            let cfg = MapperConfig::default();
+            let m = Model::<Mapper>::new(&cfg, seed, &dev).map_err(err)?;
+            let x = uniform(&mut rng, &[batch, cfg.views, 3, cfg.image_size, cfg.image_size])?;
+            let y = labels(&mut rng, batch * cfg.map_size * cfg.map_size, 2, &[batch, cfg.map_size, cfg.map_size])?;
+            NetCase {
+                vars: vars_of(m.varmap()),
+                run: Box::new(move |train| {
+                    let logits = m.net.forward_t(&x, train)?;
+                    if train { pixel_cross_entropy(&logits, &y, None) } else { Ok(logits) }
+                }),
+            }
+        }
+        NetKind::Segmenter => {
+            let cfg = SegmenterConfig::default();
+            let m = Model::<Segmenter>::new(&cfg, seed, &dev).map_err(err)?;
+            let x = uniform(&mut rng, &[batch, 3, 64, 64])?;
+            let y = labels(&mut rng, batch * 64 * 64, cfg.num_classes, &[batch, 64, 64])?;
+            NetCase {
+                vars: vars_of(m.varmap()),
+                run: Box::new(move |train| {
+                    let logits = m.net.forward_t(&x, train)?;
+                    if train { pixel_cross_entropy(&logits, &y, None) } else { Ok(logits) }
+                }),
+            }
+        }
+        NetKind::Policy => {
+            let cfg = PolicyConfig::default();
+            let m = Model::<Policy>::new(&cfg, seed, &dev).map_err(err)?;
+            let input = PolicyInput::Ours {
+                map: uniform(&mut rng, &[batch, 1, cfg.map_size, cfg.map_size])?.round()?,
+                mask: uniform(&mut rng, &[batch, 1, cfg.image_size, cfg.image_size])?.round()?,
+            };
+            let y = labels(&mut rng, batch, cfg.num_actions, &[batch])?;
+            NetCase {
+                vars: vars_of(m.varmap()),
+                run: Box::new(move |train| {
+                    let out = m.net.forward(&input)?;
+                    if train {
+                        class_cross_entropy(&out.logits, &y)? + out.value.sqr()?.mean_all()?
+                    } else {
+                        Ok(out.logits)
+                    }
+                }),
+            }
+        }
+        NetKind::Planner => {
+            let cfg = PlannerConfig::default();
+            let m = Model::<Planner>::new(&cfg, seed, &dev).map_err(err)?;
+            let s = cfg.map_size;
+            let maps = (0..cfg.scale_extents_m.len())
+                .map(|_| uniform(&mut rng, &[batch, cfg.num_classes, s, s])?.affine(1.0, -0.4)?.round())
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let targets: Vec<u32> = (0..batch).map(|_| rng.random_range(0..cfg.num_classes as u32)).collect();
+            let input = PlannerInput { maps, target: one_hot(&targets, cfg.num_classes, &dev)? };
+            let y = labels(&mut rng, batch, cfg.num_actions, &[batch])?;
+            NetCase {
+                vars: vars_of(m.varmap()),
+                run: Box::new(move |train| {
+                    let out = m.net.forward(&input)?;
+                    if train { class_cross_entropy(&out.logits, &y) } else { Ok(out.logits) }
+                }),
+            }
+        }
+    })
+}
+
+/// Times `iters` inference forward passes and `iters` training passes (forward, loss, backward) of
+/// `net` at its default size on a batch of `batch` random samples, on `threads` rayon threads; the
+/// medians give the samples per second.
+pub fn network_throughput(
+    net: NetKind,
+    threads: usize,
+    batch: usize,
+    iters: usize,
+) -> Result<NetThroughput, BenchError> {
+    if threads == 0 || iters == 0 || batch == 0 {
+        return Err(BenchError::Empty);
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    pool.install(|| {
+        let case = net_case(net, batch, 1)?;
+        let parameters = case.vars.iter().map(|v| v.elem_count()).sum();
+        let (mut fwd, mut train) = (Vec::new(), Vec::new());
+        for i in 0..1 + iters {
+            let t0 = Instant::now();
+            let y = (case.run)(false)?;
+            // Reading one value waits for every lazy op of the pass.
+            y.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+            let t1 = Instant::now();
+            let loss = (case.run)(true)?;
+            let grads = loss.backward()?;
+            drop(grads);
+            let t2 = Instant::now();
+            if i > 0 {
+                fwd.push((t1 - t0).as_secs_f64());
+                train.push((t2 - t1).as_secs_f64());
+            }
+        }
+        Ok(NetThroughput {
+            net,
+            threads,
+            batch,
+            parameters,
+            forward_samples_per_sec: batch as f64 / median(&mut fwd),
+            train_samples_per_sec: batch as f64 / median(&mut train),
+        })
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,6 +407,17 @@ mod tests {
         assert!((ours.last_loss - stock.last_loss).abs() < 1e-2 * ours.last_loss, "{ours:?} vs {stock:?}");
         assert!(ours.total_ms > 0.0 && ours.forward_ms > 0.0);
         assert!(matches!(reference_step(0, 1), Err(BenchError::Empty)));
+    }
+
+    #[test]
+    fn every_network_reports_positive_throughput() {
+        for net in NetKind::ALL {
+            let t = network_throughput(net, 1, 2, 1).unwrap();
+            assert!(t.parameters > 1000, "{t:?}");
+            assert!(t.forward_samples_per_sec > 0.0 && t.forward_samples_per_sec.is_finite(), "{t:?}");
+            assert!(t.train_samples_per_sec > 0.0 && t.train_samples_per_sec.is_finite(), "{t:?}");
+        }
+        assert!(matches!(network_throughput(NetKind::Policy, 1, 0, 1), Err(BenchError::Empty)));
     }
 
     #[test]

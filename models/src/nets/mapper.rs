@@ -20,6 +20,26 @@ pub const OCCUPIED: u32 = 0;
 /// Output channel of the free class (the thesis's second channel).
 pub const FREE: u32 = 1;
 
+/// How the encoded views are combined before the fully connected layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ViewFusion {
+    /// Sum the 4 feature maps. The sum is symmetric in the views, so the network cannot tell
+    /// which view saw an obstacle (ahead or behind); kept for configurations written before
+    /// [`ViewFusion::Concat`].
+    Sum,
+    /// Concatenate them, so that the first fully connected layer is a per-view linear view
+    /// transformer followed by the sum (Pan et al. 2019): each view keeps its direction.
+    Concat,
+}
+
+impl ViewFusion {
+    /// The fusion of configurations that do not name one (written when only `Sum` existed).
+    fn legacy() -> Self {
+        Self::Sum
+    }
+}
+
 /// Sizes of the [`Mapper`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -31,6 +51,9 @@ pub struct MapperConfig {
     /// Channels of each encoder stage; each stage halves the resolution (strided 3x3 conv) and
     /// adds one residual block.
     pub encoder_channels: Vec<usize>,
+    /// How the views' features are combined before the fully connected layers.
+    #[serde(default = "ViewFusion::legacy")]
+    pub view_fusion: ViewFusion,
     /// Width of the first fully connected layer (the second restores the feature map's size).
     pub fc_hidden: usize,
     /// Bin counts of the spatial pyramid pooling (each divides the bottleneck side
@@ -54,6 +77,7 @@ impl Default for MapperConfig {
             views: 4,
             image_size: 64,
             encoder_channels: vec![16, 32, 48, 64],
+            view_fusion: ViewFusion::Concat,
             fc_hidden: 256,
             spp_bins: vec![1, 2, 4],
             spp_channels: 16,
@@ -71,6 +95,7 @@ impl MapperConfig {
             views: 4,
             image_size: 16,
             encoder_channels: vec![8, 8],
+            view_fusion: ViewFusion::Concat,
             fc_hidden: 32,
             spp_bins: vec![1, 2],
             spp_channels: 4,
@@ -153,7 +178,11 @@ impl Mapper {
         }
         let b = cfg.bottleneck();
         let flat = c * b * b;
-        let fc1 = candle_nn::linear(flat, cfg.fc_hidden, vb.pp("fc1"))?;
+        let fused = match cfg.view_fusion {
+            ViewFusion::Sum => flat,
+            ViewFusion::Concat => cfg.views * flat,
+        };
+        let fc1 = candle_nn::linear(fused, cfg.fc_hidden, vb.pp("fc1"))?;
         let fc2 = candle_nn::linear(cfg.fc_hidden, flat, vb.pp("fc2"))?;
         let mut spp = Vec::new();
         for (i, &bins) in cfg.spp_bins.iter().enumerate() {
@@ -184,8 +213,11 @@ impl Mapper {
             x = s.res.forward_t(&s.down.forward_t(&x, train)?, train)?;
         }
         let (_, fc, fh, fw) = x.dims4()?;
-        let x = x.reshape((b, v, fc, fh, fw))?.sum(1)?;
-        let x = self.fc1.forward(&x.flatten_from(1)?)?.relu()?;
+        let x = match cfg.view_fusion {
+            ViewFusion::Sum => x.reshape((b, v, fc, fh, fw))?.sum(1)?.flatten_from(1)?,
+            ViewFusion::Concat => x.reshape((b, v * fc * fh * fw))?,
+        };
+        let x = self.fc1.forward(&x)?.relu()?;
         let x = self.fc2.forward(&x)?.relu()?.reshape((b, fc, fh, fw))?;
         let mut levels = vec![x.clone()];
         for (bins, proj) in &self.spp {
@@ -247,6 +279,28 @@ mod tests {
         let wrong = images(1, &MapperConfig::default(), 0);
         let m = Model::<Mapper>::new(&MapperConfig::tiny(), 1, &Device::Cpu).unwrap();
         assert!(m.net.forward_t(&wrong, false).is_err());
+    }
+
+    #[test]
+    fn concat_fusion_tells_the_views_apart_and_sum_cannot() {
+        let x = images(1, &MapperConfig::tiny(), 4);
+        // the same views with front and back swapped
+        let order = Tensor::new(&[2u32, 1, 0, 3], &Device::Cpu).unwrap();
+        let swapped = x.index_select(&order, 1).unwrap();
+        for (fusion, differs) in [(ViewFusion::Sum, false), (ViewFusion::Concat, true)] {
+            let cfg = MapperConfig { view_fusion: fusion, ..MapperConfig::tiny() };
+            let m = Model::<Mapper>::new(&cfg, 2, &Device::Cpu).unwrap();
+            let a = m.net.forward_t(&x, false).unwrap();
+            let b = m.net.forward_t(&swapped, false).unwrap();
+            let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert_eq!(diff > 1e-4, differs, "{fusion:?}: {diff}");
+        }
+        let legacy: MapperConfig = serde_json::from_value(serde_json::json!({
+            "views": 4, "image_size": 16, "encoder_channels": [8, 8], "fc_hidden": 32, "spp_bins": [1, 2],
+            "spp_channels": 4, "decoder_channels": [8], "map_size": 8, "map_extent_m": 3.2
+        }))
+        .unwrap();
+        assert_eq!(legacy.view_fusion, ViewFusion::Sum);
     }
 
     #[test]

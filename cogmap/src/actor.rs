@@ -1,0 +1,145 @@
+//! `cogmap actor`: drives a batch of in-process environments on the preset's training houses,
+//! runs batched policy inference and streams trajectory chunks to a learner (iceoryx2 or gRPC),
+//! following its weight broadcasts. Stops on Ctrl-C / SIGTERM (or, with `--exit-on-stdin-eof`,
+//! when its standard input closes: how `cogmap train` stops its actors).
+
+use std::io::Read;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use cogmap_actor::{Actor, ActorConfig, make_envs};
+use cogmap_env::procgen::Split;
+use cogmap_learner::eval::load_houses;
+use cogmap_learner::obs::ObsSpec;
+use cogmap_link::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
+use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
+use cogmap_link::{ChunkSink, Reconnect, WeightSource};
+
+use crate::train::Preset;
+
+/// Arguments of `cogmap actor`.
+#[derive(Args, Debug)]
+pub struct ActorArgs {
+    /// Send to the learner serving this iceoryx2 service name (this host).
+    #[arg(long, conflicts_with = "grpc", required_unless_present = "grpc")]
+    ipc: Option<String>,
+    /// Send to the learner at this gRPC address (host:port).
+    #[arg(long)]
+    grpc: Option<String>,
+    /// This actor's id.
+    #[arg(long)]
+    id: u64,
+    /// The preset (must match the learner's).
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Environments driven together (default: the preset's).
+    #[arg(long)]
+    envs: Option<usize>,
+    /// Training houses: train-split indices 0..H (default: the preset's).
+    #[arg(long)]
+    houses: Option<u64>,
+    /// Seed of the episodes and the action sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// This process's incarnation (default: the current time in nanoseconds, so a restarted actor
+    /// never repeats its chunk numbers).
+    #[arg(long)]
+    incarnation: Option<u64>,
+    /// Stop after this many rounds (one chunk per environment each).
+    #[arg(long)]
+    max_rounds: Option<u64>,
+    /// Stop when standard input closes.
+    #[arg(long)]
+    exit_on_stdin_eof: bool,
+}
+
+/// Runs `cogmap actor`.
+pub fn run_actor(args: ActorArgs) -> Result<()> {
+    let preset = Preset::by_name(&args.preset)?;
+    let policy = preset.learner.policy.clone();
+    let houses = args.houses.unwrap_or(preset.train_houses);
+    let envs = args.envs.unwrap_or(preset.envs_per_actor);
+    let incarnation = match args.incarnation {
+        Some(i) => i,
+        None => SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64),
+    };
+    let worlds = load_houses(Split::Train, 0, houses).context("generating the training houses")?;
+    let envs =
+        make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
+    let cfg = ActorConfig {
+        actor_id: args.id,
+        incarnation,
+        chunk_steps: preset.chunk_steps,
+        seed: args.seed,
+        policy,
+        weight_seed: preset.learner.seed,
+        obs: ObsSpec::default(),
+    };
+    let mut actor = Actor::new(cfg, envs).context("building the actor")?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    crate::learner::on_shutdown_signal(stop.clone())?;
+    if args.exit_on_stdin_eof {
+        let s = stop.clone();
+        std::thread::Builder::new()
+            .name("stdin-eof".into())
+            .spawn(move || {
+                let mut buf = [0u8; 256];
+                let mut stdin = std::io::stdin();
+                while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
+                s.store(true, Ordering::Release);
+            })
+            .context("starting the stdin watcher")?;
+    }
+
+    let reconnect = Reconnect {
+        min_delay: Duration::from_millis(20),
+        max_delay: Duration::from_secs(1),
+        give_up_after: Duration::from_secs(3),
+    };
+    let (mut sink, mut weights): (Box<dyn ChunkSink>, Box<dyn WeightSource>) = match (&args.ipc, &args.grpc) {
+        (Some(name), None) => {
+            let cfg = IpcSinkConfig {
+                actor_id: args.id,
+                incarnation,
+                reconnect: reconnect.clone(),
+                ..IpcSinkConfig::default()
+            };
+            (
+                Box::new(IpcChunkSink::new(name, cfg).context("iceoryx2 chunk sink")?),
+                Box::new(IpcWeightSource::new(name, 0, reconnect.clone()).context("iceoryx2 weight source")?),
+            )
+        }
+        (None, Some(addr)) => {
+            let cfg = GrpcSinkConfig {
+                actor_id: args.id,
+                incarnation,
+                reconnect: reconnect.clone(),
+                ..GrpcSinkConfig::default()
+            };
+            (
+                Box::new(GrpcChunkSink::new(addr, cfg).context("gRPC chunk sink")?),
+                Box::new(
+                    GrpcWeightSource::new(addr, args.id, 0, reconnect.clone(), DEFAULT_MAX_WEIGHT_BYTES)
+                        .context("gRPC weight source")?,
+                ),
+            )
+        }
+        _ => bail!("give exactly one of --ipc NAME and --grpc ADDR"),
+    };
+    tracing::info!(id = args.id, incarnation, houses, "actor running");
+    let stats = actor.run(sink.as_mut(), weights.as_mut(), &stop, args.max_rounds, &reconnect).context("actor loop")?;
+    tracing::info!(?stats, "actor stopped");
+    println!(
+        "{}",
+        serde_json::json!({
+            "actor_id": args.id, "incarnation": incarnation, "steps": stats.steps, "episodes": stats.episodes,
+            "successes": stats.successes, "chunks_sent": stats.chunks_sent, "chunks_lost": stats.chunks_lost,
+            "weight_updates": stats.weight_updates, "weight_version": actor.weight_version(),
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! `cogmap pretrain mapper|segmenter|planner`: supervised training on a dataset (or a whole preset
+//! pipeline), with a progress bar showing the loss, validation on held-out houses, resumable
+//! checkpoints, a learning curve, and the final metrics as the last stdout line (JSON).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use cogmap_dataset::Kind;
+use cogmap_models::nets::planner::FuserKind;
+use cogmap_pretrain::preset::{Overrides, Preset, default_run, plan, run_plan};
+use cogmap_pretrain::{Progress, run};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// The planner's fuser on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum FuserArg {
+    /// The thesis's: map, broadcast one-hot target and previous value map concatenated.
+    Plain,
+    /// The map gated by the target (where the target is) and a learned target embedding.
+    TargetGated,
+}
+
+/// Arguments of `cogmap pretrain`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PretrainArgs {
+    /// The network: mapper, segmenter or planner.
+    pub net: String,
+    /// The dataset directory (written by `cogmap dataset`); not needed with --preset.
+    #[arg(long, required_unless_present = "preset")]
+    pub data: Option<PathBuf>,
+    /// The output directory: checkpoint, curve, result; a re-run resumes from its checkpoint.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Run a whole preset pipeline (quick: dataset + training + validation in at most 30 min on
+    /// 2 cores; full: longer, more data); its dataset goes to OUT/data.
+    #[arg(long, conflicts_with = "data")]
+    pub preset: Option<String>,
+    /// Training steps.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Samples per step.
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Peak learning rate (warm-up, then cosine decay).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seed of the weights, the data order and the augmentation.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Held-out validation houses (split val).
+    #[arg(long)]
+    pub val_houses: Option<usize>,
+    /// Validate every M steps.
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Checkpoint every M steps.
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// The planner's fuser (default target-gated).
+    #[arg(long, value_enum)]
+    pub fuser: Option<FuserArg>,
+    /// Planner evaluation episodes per setting (training houses, held-out houses).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+}
+
+/// An indicatif bar per stage.
+struct Bars {
+    bar: Option<ProgressBar>,
+}
+
+impl Progress for Bars {
+    fn begin(&mut self, stage: &str, total: u64, done: u64) {
+        let bar = ProgressBar::new(total);
+        let style = ProgressStyle::with_template("{prefix:>22} [{bar:30}] {pos}/{len} {msg} ({elapsed} < {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        bar.set_style(style);
+        bar.set_prefix(stage.to_string());
+        bar.set_position(done);
+        self.bar = Some(bar);
+    }
+
+    fn advance(&mut self, done: u64, message: &str) {
+        if let Some(b) = &self.bar {
+            b.set_position(done);
+            if !message.is_empty() {
+                b.set_message(message.to_string());
+            }
+        }
+    }
+
+    fn end(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish();
+        }
+    }
+}
+
+/// Runs `cogmap pretrain`.
+pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
+    let kind: Kind = args.net.parse().with_context(|| format!("unknown network {:?}", args.net))?;
+    if args.fuser.is_some() && kind != Kind::Planner {
+        bail!("--fuser applies to the planner only");
+    }
+    let overrides = Overrides {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        seed: args.seed,
+        val_houses: args.val_houses,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        fuser: args.fuser.map(|f| match f {
+            FuserArg::Plain => FuserKind::Plain,
+            FuserArg::TargetGated => FuserKind::TargetGated,
+        }),
+        episodes: args.episodes,
+    };
+    let mut bars = Bars { bar: None };
+    let result = match (&args.preset, &args.data) {
+        (Some(name), _) => {
+            let preset: Preset = name.parse()?;
+            let mut p = plan(kind, preset, &args.out);
+            overrides.apply(&mut p.run);
+            run_plan(&p, &mut bars).with_context(|| format!("pretrain {kind} --preset {name}"))?
+        }
+        (None, Some(data)) => {
+            let mut cfg = default_run(kind, data.clone(), args.out.clone());
+            overrides.apply(&mut cfg);
+            run(&cfg, &mut bars).with_context(|| format!("pretrain {kind} on {}", data.display()))?
+        }
+        (None, None) => bail!("give --data DIR or --preset quick|full"),
+    };
+    bars.end();
+    println!("{}", serde_json::to_string(&result)?);
+    Ok(())
+}

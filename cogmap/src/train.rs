@@ -1,0 +1,332 @@
+//! `cogmap train`: the local all-in-one run. Starts the learner and N actors as separate processes
+//! of this executable (connected through iceoryx2, or gRPC with `--transport grpc`), waits for the
+//! learner's time budget, stops the actors, evaluates the trained and the random policy on new
+//! (test-split) houses and writes `DIR/summary.json` and a learning-curve PNG.
+//!
+//! Also home of the training presets, which `cogmap learner` and `cogmap actor` share so that both
+//! sides agree on the policy's shape and the initial weights.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use cogmap_env::episode::EpisodeConfig;
+use cogmap_env::procgen::Split;
+use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, load_houses};
+use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
+use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use serde::Serialize;
+
+/// Everything that shapes a training run; the learner and every actor build it from its name.
+#[derive(Clone, Debug)]
+pub struct Preset {
+    /// The preset's name.
+    pub name: &'static str,
+    /// The learner (and the policy inside it).
+    pub learner: LearnerConfig,
+    /// The training episodes.
+    pub episode: EpisodeConfig,
+    /// Training houses: `Split::Train` indices `0..train_houses`.
+    pub train_houses: u64,
+    /// Environments per actor.
+    pub envs_per_actor: usize,
+    /// Steps per chunk.
+    pub chunk_steps: usize,
+    /// Chunks the learner takes per update at most.
+    pub batch_chunks: usize,
+    /// Training time budget (seconds) of `cogmap train`.
+    pub seconds: u64,
+    /// Actors `cogmap train` starts by default.
+    pub actors: usize,
+    /// Evaluation on new houses.
+    pub eval: EvalConfig,
+    /// Evaluated houses: `Split::Test` indices `0..test_houses`.
+    pub test_houses: u64,
+}
+
+impl Preset {
+    /// The preset called `name`.
+    pub fn by_name(name: &str) -> Result<Preset> {
+        match name {
+            "quick" => Ok(Preset::quick()),
+            "tiny" => Ok(Preset::tiny()),
+            other => bail!("unknown preset {other:?} (known: quick, tiny)"),
+        }
+    }
+
+    /// `quick`: ground-truth representations, a small policy, several training houses, new houses
+    /// at test; about 10 minutes on 2 cores.
+    pub fn quick() -> Preset {
+        let policy = PolicyConfig {
+            variant: PolicyVariant::Ours,
+            map_size: 16,
+            image_size: 16,
+            tower_channels: vec![16, 16],
+            hidden: 64,
+            ..PolicyConfig::default()
+        };
+        let max_steps = 100;
+        Preset {
+            name: "quick",
+            learner: LearnerConfig {
+                policy,
+                seed: 1,
+                max_chunk_steps: 20,
+                broadcast_every: 1,
+                max_policy_lag: 30,
+                ..LearnerConfig::default()
+            },
+            // A success bonus (the thesis has none) gives the short run a clear learning signal.
+            episode: EpisodeConfig { max_steps, min_distance: 5, success_reward: 1.0, ..EpisodeConfig::default() },
+            train_houses: 8,
+            envs_per_actor: 16,
+            chunk_steps: 20,
+            batch_chunks: 16,
+            seconds: 600,
+            actors: 1,
+            eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
+            test_houses: 5,
+        }
+    }
+
+    /// `tiny`: the tests' preset (one training house, seconds of training).
+    pub fn tiny() -> Preset {
+        let q = Preset::quick();
+        Preset {
+            name: "tiny",
+            learner: LearnerConfig { policy: PolicyConfig::tiny(PolicyVariant::Ours), ..q.learner },
+            episode: EpisodeConfig { max_steps: 40, ..q.episode },
+            train_houses: 1,
+            envs_per_actor: 4,
+            chunk_steps: 10,
+            batch_chunks: 4,
+            seconds: 20,
+            actors: 1,
+            eval: EvalConfig { episodes_per_house: 10, max_steps: 40, ..q.eval },
+            test_houses: 1,
+        }
+    }
+}
+
+/// How the roles talk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Transport {
+    /// iceoryx2 shared memory (this host).
+    Ipc,
+    /// gRPC over loopback.
+    Grpc,
+}
+
+/// Arguments of `cogmap train`.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The preset (`quick`, or `tiny` for tests).
+    #[arg(long, default_value = "quick")]
+    preset: String,
+    /// Output directory: checkpoints, metrics, summary.json, learning_curve.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// The transport between actors and learner.
+    #[arg(long, value_enum, default_value = "ipc")]
+    transport: Transport,
+    /// Actor processes (default: the preset's).
+    #[arg(long)]
+    actors: Option<usize>,
+    /// Training seconds (default: the preset's).
+    #[arg(long)]
+    seconds: Option<u64>,
+    /// Seed of the actors' sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// One evaluated policy in `summary.json`.
+#[derive(Serialize)]
+struct PolicySummary {
+    success_within_ms: [f64; 5],
+    success_rate: f64,
+    spl: f64,
+    average_length: f64,
+    average_return: f64,
+    episodes: usize,
+}
+
+impl From<&EvalReport> for PolicySummary {
+    fn from(r: &EvalReport) -> Self {
+        PolicySummary {
+            success_within_ms: r.success_within_ms,
+            success_rate: r.success_rate,
+            spl: r.spl,
+            average_length: r.average_length,
+            average_return: r.average_return,
+            episodes: r.episodes,
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct Summary {
+    preset: String,
+    transport: String,
+    actors: usize,
+    train_houses: u64,
+    test_houses: u64,
+    trained: PolicySummary,
+    random: PolicySummary,
+    total_frames: u64,
+    total_updates: u64,
+    train_seconds: f64,
+    wall_seconds: f64,
+}
+
+fn spawn(exe: &Path, args: &[String], stdin: Stdio) -> Result<Child> {
+    Command::new(exe)
+        .args(args)
+        .stdin(stdin)
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
+}
+
+fn free_port() -> Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
+    Ok(l.local_addr().context("finding a free port")?.port())
+}
+
+/// Runs `cogmap train`.
+pub fn run_train(args: TrainArgs) -> Result<()> {
+    let wall = Instant::now();
+    let preset = Preset::by_name(&args.preset)?;
+    let actors = args.actors.unwrap_or(preset.actors).max(1);
+    let seconds = args.seconds.unwrap_or(preset.seconds);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    crate::learner::on_shutdown_signal(interrupted.clone())?;
+
+    let exe = std::env::current_exe().context("locating the cogmap executable")?;
+    let link = match args.transport {
+        Transport::Ipc => vec!["--ipc".to_string(), format!("cogmap-train-{}", std::process::id())],
+        Transport::Grpc => vec!["--grpc".to_string(), format!("127.0.0.1:{}", free_port()?)],
+    };
+    let out = args.out.display().to_string();
+    let mut learner_args = vec!["learner".to_string()];
+    learner_args.extend(link.clone());
+    learner_args.extend([
+        "--out".into(),
+        out,
+        "--preset".into(),
+        preset.name.into(),
+        "--seconds".into(),
+        seconds.to_string(),
+    ]);
+    let mut learner = spawn(&exe, &learner_args, Stdio::null())?;
+    tracing::info!(actors, seconds, transport = ?args.transport, "started the learner");
+    let mut children = Vec::new();
+    for id in 0..actors {
+        let mut a = vec!["actor".to_string()];
+        a.extend(link.clone());
+        a.extend([
+            "--id".into(),
+            id.to_string(),
+            "--preset".into(),
+            preset.name.into(),
+            "--seed".into(),
+            args.seed.to_string(),
+            "--exit-on-stdin-eof".into(),
+        ]);
+        children.push(spawn(&exe, &a, Stdio::piped())?);
+    }
+    let train_start = Instant::now();
+    let status = learner.wait().context("waiting for the learner")?;
+    let train_seconds = train_start.elapsed().as_secs_f64();
+    // Closing their stdin tells the actors to stop; one that does not is killed after a grace period.
+    for c in &mut children {
+        drop(c.stdin.take());
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    for c in &mut children {
+        loop {
+            match c.try_wait() {
+                Ok(Some(_)) => break,
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                _ => {
+                    tracing::warn!(pid = c.id(), "an actor did not stop; killing it");
+                    let _ = c.kill();
+                    let _ = c.wait();
+                    break;
+                }
+            }
+        }
+    }
+    if !status.success() {
+        bail!("the learner failed ({status})");
+    }
+    if interrupted.load(Ordering::Acquire) {
+        tracing::info!("interrupted: the learner wrote its final checkpoint; skipping the evaluation");
+        return Ok(());
+    }
+
+    let ckdir = CheckpointDir::new(args.out.join("checkpoints"), 3).context("opening the checkpoints")?;
+    let resumed = ckdir.resume().context("loading the trained policy")?;
+    let trained = resumed.learner.context("the learner left no checkpoint that loads")?;
+    let counters = trained.counters();
+    let policy = trained.config().policy.clone();
+    tracing::info!(houses = preset.test_houses, "evaluating on new houses");
+    let worlds = load_houses(Split::Test, 0, preset.test_houses).context("generating the test houses")?;
+    let (greedy, _) =
+        evaluate(&EvalPolicy::Greedy(trained.model()), &policy, &worlds, &preset.eval).context("evaluating")?;
+    let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &preset.eval).context("evaluating")?;
+    let summary = Summary {
+        preset: preset.name.into(),
+        transport: format!("{:?}", args.transport).to_lowercase(),
+        actors,
+        train_houses: preset.train_houses,
+        test_houses: preset.test_houses,
+        trained: (&greedy).into(),
+        random: (&random).into(),
+        total_frames: counters.frames,
+        total_updates: counters.updates,
+        train_seconds,
+        wall_seconds: wall.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
+    let path = args.out.join("summary.json");
+    cogmap_env::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    if let Err(e) = write_learning_curve(&args.out) {
+        tracing::warn!("no learning curve: {e:#}");
+    }
+    println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
+    Ok(())
+}
+
+/// Draws `DIR/learning_curve.png` from `DIR/metrics.jsonl`: the loss per metrics window above,
+/// the training success rate per window below (x: the window's index).
+fn write_learning_curve(dir: &Path) -> Result<()> {
+    use cogmap_pretrain::trainer::{History, ValPoint};
+    let file = std::fs::File::open(dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
+    let mut history = History::default();
+    for line in std::io::BufReader::new(file).lines() {
+        let line = line.context("reading metrics.jsonl")?;
+        let Ok(s) = serde_json::from_str::<MetricsSnapshot>(&line) else { continue };
+        let Some(loss) = s.loss_total else { continue };
+        history.loss.push(loss as f32);
+        if let Some(rate) = s.success_rate {
+            let metrics = [("success_rate".to_string(), rate)].into_iter().collect();
+            history.val.push(ValPoint { step: history.loss.len() as u64, metrics });
+        }
+    }
+    cogmap_pretrain::curve::write_curve(
+        &history,
+        "success_rate",
+        &dir.join("learning_curve.png"),
+        &dir.join("learning_curve.json"),
+    )
+    .context("drawing the learning curve")?;
+    Ok(())
+}

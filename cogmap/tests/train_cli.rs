@@ -1,0 +1,97 @@
+//! `cogmap learner` and `cogmap actor` as separate processes over iceoryx2: an actor killed with
+//! SIGKILL mid-stream costs only its in-flight chunks and training goes on; a learner restarted
+//! with `--resume` continues from its checkpoint's counters and the surviving actor reconnects by
+//! itself. Budgets are update counts, not times.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const DEADLINE: Duration = Duration::from_secs(120);
+
+fn cogmap() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_cogmap"))
+}
+
+fn learner(name: &str, out: &Path, max_updates: u64, resume: bool) -> Child {
+    let mut c = cogmap();
+    c.args(["learner", "--ipc", name, "--preset", "tiny", "--metrics-secs", "0.2", "--max-updates"])
+        .arg(max_updates.to_string())
+        .arg("--out")
+        .arg(out);
+    if resume {
+        c.arg("--resume");
+    }
+    c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap()
+}
+
+fn actor(name: &str, id: u64) -> Child {
+    cogmap()
+        .args(["actor", "--ipc", name, "--preset", "tiny", "--envs", "2", "--exit-on-stdin-eof", "--id"])
+        .arg(id.to_string())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// Waits for `child` to exit (killing it at the deadline) and returns its last stdout line as JSON.
+fn finish(mut child: Child) -> serde_json::Value {
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > DEADLINE {
+            child.kill().unwrap();
+            panic!("a process did not finish in time");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{:?}", out.status);
+    let text = String::from_utf8(out.stdout).unwrap();
+    serde_json::from_str(text.lines().last().expect("a JSON line")).unwrap()
+}
+
+fn updates_so_far(out: &Path) -> u64 {
+    let Ok(text) = std::fs::read_to_string(out.join("metrics.jsonl")) else { return 0 };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["updates"].as_u64())
+        .max()
+        .unwrap_or(0)
+}
+
+#[test]
+fn killed_actor_and_resumed_learner() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let name = format!("cogmap-train-cli-{}", std::process::id());
+    let l1 = learner(&name, &out, 400, false);
+    let mut a0 = actor(&name, 0);
+    let mut a1 = actor(&name, 1);
+    let start = Instant::now();
+    while updates_so_far(&out) < 20 {
+        assert!(start.elapsed() < DEADLINE, "no updates");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    a1.kill().unwrap(); // SIGKILL mid-stream
+    a1.wait().unwrap();
+    let r1 = finish(l1);
+    assert!(r1["updates"].as_u64().unwrap() >= 400, "training went on without actor 1: {r1}");
+    assert_eq!((r1["refused_invalid"].as_u64(), r1["undecodable"].as_u64()), (Some(0), Some(0)), "{r1}");
+
+    // Only actor 0 is left; the resumed learner reaches its budget only if it reconnects.
+    let l2 = learner(&name, &out, 800, true);
+    let r2 = finish(l2);
+    assert!(r2["updates"].as_u64().unwrap() >= 800, "{r2}");
+    assert!(r2["frames"].as_u64().unwrap() > r1["frames"].as_u64().unwrap(), "counters carried over: {r1} {r2}");
+    assert_eq!(r2["duplicates"].as_u64(), Some(0), "{r2}");
+    drop(a0.stdin.take());
+    let s0 = finish(a0);
+    assert!(
+        s0["weight_version"].as_u64().unwrap() > r1["version"].as_u64().unwrap(),
+        "follows the resumed learner: {s0}"
+    );
+    assert!(s0["chunks_lost"].as_u64().unwrap() < s0["chunks_sent"].as_u64().unwrap() / 10, "{s0}");
+}

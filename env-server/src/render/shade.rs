@@ -1,0 +1,501 @@
+//! Shading: each column's runs of rows become pixels of the column-major scratch frame, a vector
+//! of rows at a time, and the scratch frame is transposed into the row-major `Frame`.
+//!
+//! A pixel is `0xCCBBGGRR`: colour channels scaled by a brightness `k` in 1/256 units, and the
+//! class in the top byte. Each channel is `(c * k) >> 8` as in 16-bit arithmetic, which is exact
+//! because `c <= 255` and `k <= 256`; a textured brightness is `(k * texel) >> 8` with `k <= 255`
+//! (every surface lies at positive depth, so the light is below 1) and `texel <= 256`.
+
+use super::lanes::Lanes;
+use super::{
+    FACE_BOTTOM, FACE_TOP, FACE_X, FALLOFF, Frame, KEY_CEILING, KEY_FLOOR, PAD, Paint, Pose, Renderer, Scratch, fx,
+    pixel,
+};
+use crate::category::{CLASS_CEILING, CLASS_FLOOR, ClassId};
+use crate::scene::{NO_ROOM, ROOM_CELL};
+
+/// Texels per side of a pattern texture; one texture spans two pattern periods.
+pub(super) const TEX: usize = 64;
+
+/// Adding 1.5 * 2^23 leaves the nearest integer of a float in the low mantissa bits (exact for
+/// |x| < 2^22), which wraps into a texture with a mask and costs less than a conversion.
+const MAGIC: f32 = 12_582_912.0;
+
+/// The textures of the patterns, built once.
+pub(super) struct Textures {
+    /// One `TEX * TEX` map per pattern (plain first) of brightness factors 1..=256 (1/256 units),
+    /// one after the other, then one entry of padding (wide gathers read 4 bytes).
+    texels: Vec<u16>,
+}
+
+const PATTERNS: usize = 5;
+
+impl Textures {
+    fn build() -> Textures {
+        let half = TEX / 2;
+        let maps: [&dyn Fn(usize, usize) -> f32; PATTERNS] = [
+            &|_, _| 1.0,
+            &|x, _| if x < half { 1.0 } else { 0.84 },
+            &|x, y| if (x < half) == (y < half) { 1.0 } else { 0.78 },
+            &|x, y| 0.82 + (hash2((x / 4) as i32, (y / 4) as i32) & 0xff) as f32 * (0.18 / 255.0),
+            &|x, y| {
+                let row = (y / 8) as i32;
+                let off = (hash2(row, 7) % TEX as u32) as usize;
+                let plank = ((x + off) / 32) as i32;
+                if y.is_multiple_of(8) || (x + off).is_multiple_of(32) {
+                    0.7
+                } else {
+                    0.86 + (hash2(row, plank) & 0xff) as f32 * (0.14 / 255.0)
+                }
+            },
+        ];
+        let mut texels = Vec::with_capacity(PATTERNS * TEX * TEX + 1);
+        for f in maps {
+            texels.extend((0..TEX * TEX).map(|i| u16::from((f(i % TEX, i / TEX).clamp(0.0, 1.0) * 255.0) as u8) + 1));
+        }
+        texels.push(256);
+        Textures { texels }
+    }
+
+    /// The map of pattern `tex` (plain for an unknown pattern), and the maps after it.
+    #[inline(always)]
+    fn map(&self, tex: u8) -> &[u16] {
+        let tex = if usize::from(tex) < PATTERNS { usize::from(tex) } else { 0 };
+        &self.texels[tex * TEX * TEX..]
+    }
+}
+
+pub(super) fn textures() -> &'static Textures {
+    static TEXTURES: std::sync::OnceLock<Textures> = std::sync::OnceLock::new();
+    TEXTURES.get_or_init(Textures::build)
+}
+
+fn hash2(a: i32, b: i32) -> u32 {
+    let mut h = (a as u32).wrapping_mul(0x9E37_79B1) ^ (b as u32).wrapping_mul(0x85EB_CA77);
+    h ^= h >> 15;
+    h = h.wrapping_mul(0x2C1B_3C6D);
+    h ^ (h >> 12)
+}
+
+/// A colour and class, ready to turn vectors of brightness into pixels.
+#[derive(Clone, Copy)]
+struct Colour<L: Lanes> {
+    /// Red and blue in the two 16-bit halves of each lane, green in the low half.
+    rb: L::I,
+    g: L::I,
+    class: L::I,
+    mask_rb: L::I,
+    mask_g: L::I,
+}
+
+impl<L: Lanes> Colour<L> {
+    #[inline(always)]
+    fn new(l: L, rgb: [u8; 3], class: ClassId) -> Colour<L> {
+        let [r, g, b] = rgb.map(u32::from);
+        Colour {
+            rb: l.splat_i(r | b << 16),
+            g: l.splat_i(g),
+            class: l.splat_i(u32::from(class) << 24),
+            mask_rb: l.splat_i(0x00ff_00ff),
+            mask_g: l.splat_i(0xff00),
+        }
+    }
+
+    /// The pixels at brightness `k` (0..=256 per lane).
+    #[inline(always)]
+    fn at(&self, l: L, k: L::I) -> L::I {
+        let kk = l.or(k, l.shl::<16>(k));
+        let rb = l.and(l.shr::<8>(l.mul16(kk, self.rb)), self.mask_rb);
+        let g = l.and(l.mul16(k, self.g), self.mask_g);
+        l.or(l.or(rb, g), self.class)
+    }
+}
+
+/// The texel index of texture coordinates (u, v), wrapping.
+#[inline(always)]
+fn texel_index<L: Lanes>(l: L, u: L::F, v: L::F) -> L::I {
+    let (magic, mask) = (l.splat(MAGIC), l.splat_i(TEX as u32 - 1));
+    let x = l.and(l.bits(l.add(u, magic)), mask);
+    let y = l.and(l.bits(l.add(v, magic)), mask);
+    l.or(l.shl::<6>(y), x)
+}
+
+/// The end of the run of entries equal to `v[r]` that starts at `r`, at most `limit` (`v` holds
+/// whole vectors of entries past `limit`), a whole aligned vector at a time.
+#[inline(always)]
+fn run_end<L: Lanes>(l: L, v: &[u32], r: usize, limit: usize) -> usize {
+    let kv = l.splat_i(v[r]);
+    let lanes = (1u32 << L::N) - 1;
+    let mut i = r / L::N * L::N;
+    // lanes before r do not count
+    let mut skip = lanes << (r - i) & lanes;
+    while i < limit {
+        let ne = !l.mask_bits(l.eq_i(l.load_i(&v[i..i + L::N]), kv)) & skip;
+        if ne != 0 {
+            return (i + ne.trailing_zeros() as usize).min(limit);
+        }
+        skip = lanes;
+        i += L::N;
+    }
+    limit
+}
+
+/// Marks in `ends` the rows of a column whose key differs from the next row's (and the last row),
+/// a whole aligned vector of rows at a time (`keys` holds whole vectors past row `h`).
+#[inline(always)]
+pub(super) fn run_ends<L: Lanes>(l: L, keys: &[u32], h: usize, ends: &mut [u64]) {
+    let lanes = (1u32 << L::N) - 1;
+    for (word, e) in ends.iter_mut().enumerate() {
+        let mut bits = 0u64;
+        for k in 0..64 / L::N {
+            let i = word * 64 + k * L::N;
+            if i >= h {
+                break;
+            }
+            let v = l.load_i(&keys[i..i + L::N]);
+            let next = l.shift_in(v, keys[i + L::N]);
+            bits |= u64::from(!l.mask_bits(l.eq_i(v, next)) & lanes) << (k * L::N);
+        }
+        *e = bits;
+    }
+    if let Some(e) = ends.get_mut((h - 1) / 64) {
+        *e |= 1 << ((h - 1) % 64);
+    }
+}
+
+/// The first row at or after `r` that ends a run (`ends` marks the last row, so there is one).
+#[inline(always)]
+fn next_end(ends: &[u64], r: usize) -> usize {
+    let mut word = r / 64;
+    let mut bits = ends.get(word).map_or(1, |&e| e >> (r % 64) << (r % 64));
+    while bits == 0 {
+        word += 1;
+        bits = ends.get(word).copied().unwrap_or(1);
+    }
+    word * 64 + bits.trailing_zeros() as usize
+}
+
+/// Writes the vector of pixels of rows `i..i + L::N`, only in rows `a..b`.
+#[inline(always)]
+fn put<L: Lanes>(l: L, pix: &mut [u32], i: usize, a: usize, b: usize, v: L::I) {
+    let out = &mut pix[i..i + L::N];
+    if i >= a && i + L::N <= b {
+        l.store_i(out, v);
+    } else {
+        l.blend_i(out, super::row_mask(l, i, a, b), v);
+    }
+}
+
+/// The first row of the aligned vector of rows that holds row `a`.
+#[inline(always)]
+fn first<L: Lanes>(a: usize) -> usize {
+    a / L::N * L::N
+}
+
+/// Sets rows `a..b` to one pixel.
+#[inline(always)]
+fn fill<L: Lanes>(l: L, pix: &mut [u32], a: usize, b: usize, p: u32) {
+    let v = l.splat_i(p);
+    let mut i = first::<L>(a);
+    while i < b {
+        put(l, pix, i, a, b, v);
+        i += L::N;
+    }
+}
+
+impl Renderer {
+    /// Shades one column: `keys` and `depth` are its rows from `fill_rows`, `ends` its runs,
+    /// `pix` receives its pixels (colour too if `RGB`, else only the class); each slice holds
+    /// whole vectors of rows past the last row.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn shade_column<L: Lanes, const RGB: bool>(
+        &self,
+        l: L,
+        pose: Pose,
+        dir: [f32; 2],
+        tex: &Textures,
+        keys: &[u32],
+        ends: &[u64],
+        depth: &[f32],
+        rooms: &mut [u32],
+        pix: &mut [u32],
+    ) {
+        let h = self.camera.height;
+        let mut r = 0;
+        while r < h {
+            let key = keys[r];
+            let end = (next_end(ends, r) + 1).min(h);
+            if key == KEY_FLOOR || key == KEY_CEILING {
+                self.shade_plane::<L, RGB>(l, pose, dir, tex, key == KEY_FLOOR, r, end, rooms, pix);
+            } else {
+                self.shade_box::<L, RGB>(l, pose, dir, tex, key, r, end, depth, pix);
+            }
+            r = end;
+        }
+    }
+
+    /// Rows `r..end` of floor (or ceiling): the room under each decides class and paint.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn shade_plane<L: Lanes, const RGB: bool>(
+        &self,
+        l: L,
+        pose: Pose,
+        dir: [f32; 2],
+        tex: &Textures,
+        floor: bool,
+        r: usize,
+        end: usize,
+        rooms: &mut [u32],
+        pix: &mut [u32],
+    ) {
+        let scene = &*self.scene;
+        let (px, py, dx, dy) = (l.splat(pose.x), l.splat(pose.y), l.splat(dir[0]), l.splat(dir[1]));
+        let inv_cell = l.splat(1.0 / ROOM_CELL);
+        let zero = l.splat(0.0);
+        let (nx, ny) = (l.splat_i(scene.room_nx as u32), l.splat_i(scene.room_ny as u32));
+        let minus_one = l.splat_i(u32::MAX);
+        let outside = l.splat_i((self.room_grid.len() - PAD) as u32);
+        let no_room = l.splat_i(u32::from(NO_ROOM));
+        let ceiling = l.splat_i(u32::from(CLASS_CEILING) << 24);
+        let mut i = first::<L>(r);
+        while i < end {
+            // `Scene::room_index` of the points under the rows
+            let t = l.load(&self.plane_depth[i..i + L::N]);
+            let (x, y) = (l.add(px, l.mul(t, dx)), l.add(py, l.mul(t, dy)));
+            let (gx, gy) = (l.trunc(l.mul(x, inv_cell)), l.trunc(l.mul(y, inv_cell)));
+            let inside =
+                l.and(l.and(l.gt_i(gx, minus_one), l.gt_i(nx, gx)), l.and(l.gt_i(gy, minus_one), l.gt_i(ny, gy)));
+            let negative = l.or(l.lt(x, zero), l.lt(y, zero));
+            let idx = l.add_i(l.mul_i(gy, nx), gx);
+            let idx = l.select_i(negative, outside, l.select_i(inside, idx, outside));
+            let room = l.gather8(&self.room_grid, idx);
+            if floor {
+                l.store_i(&mut rooms[i..i + L::N], room);
+            } else {
+                let p = if RGB { l.load_i(&self.ceiling_pix[i..i + L::N]) } else { ceiling };
+                put(l, pix, i, r, end, l.select_i(l.eq_i(room, no_room), l.splat_i(0), p));
+            }
+            i += L::N;
+        }
+        if !floor {
+            return;
+        }
+        // runs of one room
+        let mut a = r;
+        while a < end {
+            let room = rooms[a];
+            let b = run_end(l, rooms, a, end);
+            if room == u32::from(NO_ROOM) {
+                fill(l, pix, a, b, 0);
+            } else if !RGB {
+                fill(l, pix, a, b, u32::from(CLASS_FLOOR) << 24);
+            } else {
+                let paint = self.floor_paint.get(room as usize).copied().unwrap_or(Paint::BLACK);
+                let bright = |_: L::F, kb: &[u32]| l.load_i(kb);
+                let (t, kb) = (&self.plane_depth[..], &self.plane_bright[..]);
+                horizontal(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, bright, a, b, pix);
+            }
+            a = b;
+        }
+    }
+
+    /// Rows `r..end` of one face of a box.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn shade_box<L: Lanes, const RGB: bool>(
+        &self,
+        l: L,
+        pose: Pose,
+        dir: [f32; 2],
+        tex: &Textures,
+        key: u32,
+        r: usize,
+        end: usize,
+        depth: &[f32],
+        pix: &mut [u32],
+    ) {
+        let Some(b) = self.boxes.get((key >> 2) as usize) else {
+            return fill(l, pix, r, end, 0);
+        };
+        let class = b.class;
+        if !RGB {
+            return fill(l, pix, r, end, u32::from(class) << 24);
+        }
+        let face = key & 3;
+        let t0 = depth[r];
+        let (px, py) = (pose.x + t0 * dir[0], pose.y + t0 * dir[1]);
+        let paint = if b.room_faced {
+            // a wall takes the paint of the room its face looks into
+            let back = 0.06;
+            let room = self.scene.room_index(px - back * dir[0], py - back * dir[1]);
+            self.wall_paint.get(usize::from(room)).copied().unwrap_or(b.paint)
+        } else {
+            b.paint
+        };
+        if face == FACE_TOP || face == FACE_BOTTOM {
+            let light = l.splat(if face == FACE_TOP { 1.0 } else { 0.55 });
+            let (one, falloff, scale) = (l.splat(1.0), l.splat(FALLOFF), l.splat(256.0));
+            let bright = |t: L::F, _: &[u32]| l.trunc(l.mul(l.div(light, l.add(one, l.mul(falloff, t))), scale));
+            return horizontal(l, pose, dir, tex, paint, class, depth, &self.plane_bright, bright, r, end, pix);
+        }
+        // a vertical face: one depth and one u for the whole run
+        let (u, light) = if face == FACE_X { (py, 0.86) } else { (px, 0.72) };
+        let kb = fx(light / (1.0 + FALLOFF * t0));
+        if paint.tex == 0 {
+            return fill(l, pix, r, end, pixel(paint.rgb, kb, class));
+        }
+        let eye = self.camera.eye_height;
+        let (vk0, dvk, uk) = (l.splat(eye * paint.k), l.splat(t0 * paint.k), l.splat(u * paint.k));
+        let (slant, kb) = (l.splat(0.37), l.splat_i(kb));
+        let colour = Colour::new(l, paint.rgb, class);
+        let map = tex.map(paint.tex);
+        let mut i = first::<L>(r);
+        while i < end {
+            let vk = l.sub(vk0, l.mul(l.load(&self.row_y[i..i + L::N]), dvk));
+            let idx = texel_index(l, l.add(uk, l.mul(slant, vk)), vk);
+            let k = l.shr::<8>(l.mul16(kb, l.gather16(map, idx)));
+            put(l, pix, i, r, end, colour.at(l, k));
+            i += L::N;
+        }
+    }
+}
+
+/// Rows `a..b` of a horizontal surface (floor, or a box's top or bottom) at depths `t[a..b]`, lit
+/// `bright(t, kb[a..b])`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn horizontal<L: Lanes>(
+    l: L,
+    pose: Pose,
+    dir: [f32; 2],
+    tex: &Textures,
+    paint: Paint,
+    class: ClassId,
+    t: &[f32],
+    kb: &[u32],
+    bright: impl Fn(L::F, &[u32]) -> L::I,
+    a: usize,
+    b: usize,
+    pix: &mut [u32],
+) {
+    let colour = Colour::new(l, paint.rgb, class);
+    let mut i = first::<L>(a);
+    if paint.tex == 0 {
+        while i < b {
+            let k = bright(l.load(&t[i..i + L::N]), &kb[i..i + L::N]);
+            put(l, pix, i, a, b, colour.at(l, k));
+            i += L::N;
+        }
+        return;
+    }
+    let (ax, bx) = (l.splat(pose.x * paint.k), l.splat(dir[0] * paint.k));
+    let (ay, by) = (l.splat(pose.y * paint.k), l.splat(dir[1] * paint.k));
+    let map = tex.map(paint.tex);
+    while i < b {
+        let tv = l.load(&t[i..i + L::N]);
+        let idx = texel_index(l, l.add(ax, l.mul(tv, bx)), l.add(ay, l.mul(tv, by)));
+        let k = l.shr::<8>(l.mul16(bright(tv, &kb[i..i + L::N]), l.gather16(map, idx)));
+        put(l, pix, i, a, b, colour.at(l, k));
+        i += L::N;
+    }
+}
+
+/// Writes the scratch frame (`w * h`, column-major) into the row-major frame, pixel by pixel.
+pub(super) fn write_frame(s: &Scratch, w: usize, h: usize, frame: &mut Frame) {
+    write_region(s, w, frame, 0..w, 0..h);
+}
+
+fn write_region(s: &Scratch, w: usize, frame: &mut Frame, cols: std::ops::Range<usize>, rows: std::ops::Range<usize>) {
+    for r in rows {
+        for c in cols.clone() {
+            let (i, o) = (c * s.stride + r, r * w + c);
+            let p = s.pix[i];
+            frame.depth[o] = s.depth[i];
+            frame.semantic[o] = (p >> 24) as u8;
+            frame.rgb[o * 3..o * 3 + 3].copy_from_slice(&[p as u8, (p >> 8) as u8, (p >> 16) as u8]);
+        }
+    }
+}
+
+/// Writes the classes of the scratch frame into a row-major image.
+pub(super) fn write_semantic(s: &Scratch, w: usize, h: usize, out: &mut [u8]) {
+    for (r, row) in out.chunks_exact_mut(w).take(h).enumerate() {
+        for (c, o) in row.iter_mut().enumerate() {
+            *o = (s.pix[c * s.stride + r] >> 24) as u8;
+        }
+    }
+}
+
+/// `write_frame` in 8 x 8 blocks of AVX2 transposes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(super) fn write_frame_avx2(s: &Scratch, w: usize, h: usize, frame: &mut Frame) {
+    use std::arch::x86_64::*;
+    let n = w * h;
+    let stride = s.stride;
+    assert!(stride >= h && s.depth.len() >= w * stride && s.pix.len() >= w * stride);
+    assert!(frame.depth.len() == n && frame.semantic.len() == n && frame.rgb.len() == 3 * n);
+    let (wb, hb) = (w / 8 * 8, h / 8 * 8);
+    // per 128-bit lane: the RGB bytes of its 4 pixels, then their classes
+    let bytes = _mm256_setr_epi8(
+        0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15, 0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15,
+    );
+    // the 24 RGB bytes first, then the 8 classes
+    let dwords = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
+    let (depth_in, pix_in) = (s.depth.as_ptr(), s.pix.as_ptr());
+    let (depth_out, rgb_out, sem_out) = (frame.depth.as_mut_ptr(), frame.rgb.as_mut_ptr(), frame.semantic.as_mut_ptr());
+    for cb in (0..wb).step_by(8) {
+        for rb in (0..hb).step_by(8) {
+            // SAFETY: a block reads rows rb..rb + 8 <= h of columns cb..cb + 8 <= w of the
+            // column-major scratch (`c * stride + r < w * stride`, checked above) and writes columns cb..cb + 8
+            // of rows rb..rb + 8 of the row-major frame (`r * w + c < n`; 3 bytes a pixel in `rgb`);
+            // all loads and stores are unaligned.
+            unsafe {
+                let col = |j: usize| (cb + j) * stride + rb;
+                let depth = transpose8(std::array::from_fn(|j| _mm256_loadu_ps(depth_in.add(col(j)))));
+                let pix = transpose8(std::array::from_fn(|j| _mm256_loadu_ps(pix_in.add(col(j)).cast())));
+                for i in 0..8 {
+                    let o = (rb + i) * w + cb;
+                    _mm256_storeu_ps(depth_out.add(o), depth[i]);
+                    let v =
+                        _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(_mm256_castps_si256(pix[i]), bytes), dwords);
+                    _mm_storeu_si128(rgb_out.add(o * 3).cast(), _mm256_castsi256_si128(v));
+                    let hi = _mm256_extracti128_si256::<1>(v);
+                    _mm_storel_epi64(rgb_out.add(o * 3 + 16).cast(), hi);
+                    _mm_storel_epi64(sem_out.add(o).cast(), _mm_srli_si128::<8>(hi));
+                }
+            }
+        }
+    }
+    write_region(s, w, frame, wb..w, 0..h);
+    write_region(s, w, frame, 0..wb, hb..h);
+}
+
+/// Transposes 8 x 8 lanes: `rows[j]` lane `i` becomes lane `j` of the result's vector `i`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose8(rows: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let [r0, r1, r2, r3, r4, r5, r6, r7] = rows;
+    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+    let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+    let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+    let (u0, u1) = (_mm256_shuffle_ps::<0x44>(t0, t2), _mm256_shuffle_ps::<0xEE>(t0, t2));
+    let (u2, u3) = (_mm256_shuffle_ps::<0x44>(t1, t3), _mm256_shuffle_ps::<0xEE>(t1, t3));
+    let (u4, u5) = (_mm256_shuffle_ps::<0x44>(t4, t6), _mm256_shuffle_ps::<0xEE>(t4, t6));
+    let (u6, u7) = (_mm256_shuffle_ps::<0x44>(t5, t7), _mm256_shuffle_ps::<0xEE>(t5, t7));
+    [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ]
+}

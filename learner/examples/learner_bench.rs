@@ -1,0 +1,115 @@
+//! Measures the learner library on this machine: chunk encode/decode throughput, the time of one
+//! learner update (A3C and V-trace) with the default policy, and the size and encode time of a
+//! weight snapshot. Prints one JSON object.
+//!
+//! `cargo run --release -p cogmap-learner --example learner_bench [-- UPDATES]`
+
+use std::time::Instant;
+
+use cogmap_learner::{Chunk, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, Plane, VtraceConfig};
+use cogmap_models::nets::PolicyConfig;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn chunk(cfg: &PolicyConfig, steps: usize, sequence: u64, version: u64, rng: &mut ChaCha8Rng) -> Chunk {
+    let planes = cfg
+        .inputs()
+        .into_iter()
+        .map(|(name, c, s)| Plane {
+            name: name.to_string(),
+            channels: c,
+            side: s,
+            data: (0..(steps + 1) * c * s * s).map(|_| f32::from(rng.random_bool(0.5))).collect(),
+        })
+        .collect();
+    let dones: Vec<bool> = (0..steps).map(|t| t == steps / 2).collect();
+    Chunk {
+        header: ChunkHeader { actor_id: 1, incarnation: 1, sequence, env_id: 0, weight_version: version },
+        planes,
+        actions: (0..steps).map(|_| rng.random_range(0..6)).collect(),
+        rewards: (0..steps).map(|_| rng.random_range(0.0..0.1)).collect(),
+        dones,
+        behaviour_logp: (0..steps).map(|_| -(6f32.ln())).collect(),
+        behaviour_values: vec![0.0; steps],
+        episodes: vec![EpisodeSummary { episode_return: 0.5, length: 40, success: true, min_steps: 12 }],
+    }
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let updates: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(10);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let policy = PolicyConfig::default();
+
+    // Codec: a 20-step chunk of the default policy's planes (~430 KB) and a ~1 MiB one.
+    let mut codec = Vec::new();
+    for steps in [20usize, 50] {
+        let c = chunk(&policy, steps, 0, 0, &mut rng);
+        let bytes = c.encode()?;
+        let reps = 200;
+        let t = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(c.encode()?);
+        }
+        let enc = t.elapsed().as_secs_f64() / reps as f64;
+        let t = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(Chunk::decode(&bytes)?);
+        }
+        let dec = t.elapsed().as_secs_f64() / reps as f64;
+        let t = Instant::now();
+        for _ in 0..reps {
+            c.validate(&policy, 128)?;
+        }
+        let val = t.elapsed().as_secs_f64() / reps as f64;
+        let mb = bytes.len() as f64 / 1e6;
+        codec.push(serde_json::json!({
+            "steps": steps, "bytes": bytes.len(),
+            "encode_mb_per_sec": mb / enc, "decode_mb_per_sec": mb / dec, "validate_mb_per_sec": mb / val,
+        }));
+    }
+
+    // Updates: 4 chunks of 20 steps (80 frames) per update.
+    let mut upd = Vec::new();
+    for vtrace in [None, Some(VtraceConfig::default())] {
+        let mut l = Learner::new(LearnerConfig { policy: policy.clone(), vtrace, ..LearnerConfig::default() })?;
+        let mut seq = 0;
+        let mut batch = |l: &Learner, rng: &mut ChaCha8Rng| {
+            (0..4)
+                .map(|_| {
+                    seq += 1;
+                    chunk(&policy, 20, seq, l.version(), rng)
+                })
+                .collect::<Vec<_>>()
+        };
+        let warm = batch(&l, &mut rng);
+        l.apply(warm)?;
+        let mut total = 0.0;
+        for _ in 0..updates {
+            let chunks = batch(&l, &mut rng);
+            let t = Instant::now();
+            let out = l.apply(chunks)?;
+            total += t.elapsed().as_secs_f64();
+            assert_eq!(out.updates.len(), 1);
+        }
+        let per = total / updates as f64;
+        upd.push(serde_json::json!({
+            "vtrace": vtrace.is_some(), "update_ms": per * 1e3, "frames_per_update": 80,
+            "learner_frames_per_sec": 80.0 / per, "updates_per_sec": 1.0 / per,
+        }));
+    }
+
+    let l = Learner::new(LearnerConfig { policy: policy.clone(), ..LearnerConfig::default() })?;
+    let t = Instant::now();
+    let w = l.weights()?;
+    let weights_ms = t.elapsed().as_secs_f64() * 1e3;
+
+    let threads = std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "default".into());
+    println!(
+        "{}",
+        serde_json::json!({
+            "codec": codec, "updates": upd, "weights_bytes": w.bytes.len(), "weights_encode_ms": weights_ms,
+            "candle_num_threads": threads,
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,289 @@
+//! Evaluation on held-out houses (thesis Tables 3-1 and 3-2): the greedy policy (arg-max of the
+//! logits) on ground-truth representations, or a uniform random policy, or the oracle (for
+//! reference), over seeded episodes; reports the success rate within 1 to 5 times the minimal
+//! steps, SPL (Anderson et al. 2018) and the average episode length.
+//!
+//! Every policy sees the same episodes for the same seed (episode `e` of house `h` is seeded from
+//! `(seed, h, e)`), so their numbers compare start for start.
+
+use std::sync::Arc;
+
+use candle_core::Device;
+use cogmap_env::episode::{EnvError, EpisodeConfig, World};
+use cogmap_env::nav::Action;
+use cogmap_env::procgen::{ProcgenError, Split, generate_split};
+use cogmap_env::render::Camera;
+use cogmap_env::{episode::Env, episode::GoalKind};
+use cogmap_models::nets::{Model, Policy, PolicyConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::obs::{ObsError, ObsSpec, batch_input, ground_truth};
+
+/// The multiples of the minimal steps the success rates are reported for.
+pub const MS_MULTIPLES: [u32; 5] = [1, 2, 3, 4, 5];
+
+/// How episodes are run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes per house.
+    pub episodes_per_house: usize,
+    /// Steps after which an episode fails (the thesis's 1000).
+    pub max_steps: u32,
+    /// Minimal oracle distance of the starts.
+    pub min_distance: u32,
+    /// Seed of the episodes (starts, targets) and of the random policy.
+    pub seed: u64,
+    /// How the ground-truth planes are made.
+    pub obs: ObsSpec,
+    /// The goal rule.
+    pub goal: GoalKind,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episodes_per_house: 10,
+            max_steps: 1000,
+            min_distance: 5,
+            seed: 0,
+            obs: ObsSpec::default(),
+            goal: GoalKind::BestViews,
+        }
+    }
+}
+
+/// Which policy acts.
+pub enum EvalPolicy<'a> {
+    /// The arg-max action of the network on ground-truth representations.
+    Greedy(&'a Model<Policy>),
+    /// A uniformly random action at every step.
+    Random,
+    /// The first optimal action of the exact oracle (the upper bound).
+    Oracle,
+}
+
+/// One evaluated episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Index of the house in the evaluated list.
+    pub house: usize,
+    /// Whether it reached a goal within the step limit.
+    pub success: bool,
+    /// Steps taken.
+    pub length: u32,
+    /// The oracle's minimal steps from the start.
+    pub min_steps: u32,
+    /// The undiscounted return.
+    pub episode_return: f32,
+}
+
+/// The figures of an evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Fraction of episodes that succeeded within 1, 2, 3, 4 and 5 times their minimal steps.
+    pub success_within_ms: [f64; 5],
+    /// Fraction of episodes that succeeded within the step limit.
+    pub success_rate: f64,
+    /// Success weighted by path length: mean of `success * min_steps / max(length, min_steps)`.
+    pub spl: f64,
+    /// Mean episode length in steps.
+    pub average_length: f64,
+    /// Mean undiscounted return.
+    pub average_return: f64,
+    /// Episodes evaluated.
+    pub episodes: usize,
+}
+
+impl EvalReport {
+    /// The figures of a set of episodes (all zero for none).
+    pub fn from_episodes(episodes: &[EpisodeRecord]) -> Self {
+        let n = episodes.len().max(1) as f64;
+        let mut within = [0f64; 5];
+        let (mut succ, mut spl, mut len, mut ret) = (0.0, 0.0, 0.0, 0.0);
+        for e in episodes {
+            for (w, k) in within.iter_mut().zip(MS_MULTIPLES) {
+                if e.success && u64::from(e.length) <= u64::from(k) * u64::from(e.min_steps) {
+                    *w += 1.0;
+                }
+            }
+            if e.success {
+                succ += 1.0;
+                let best = f64::from(e.min_steps);
+                spl += if best == 0.0 { 1.0 } else { best / f64::from(e.length).max(best) };
+            }
+            len += f64::from(e.length);
+            ret += f64::from(e.episode_return);
+        }
+        Self {
+            success_within_ms: within.map(|w| w / n),
+            success_rate: succ / n,
+            spl: spl / n,
+            average_length: len / n,
+            average_return: ret / n,
+            episodes: episodes.len(),
+        }
+    }
+}
+
+/// Why an evaluation could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// A house could not be generated.
+    #[error(transparent)]
+    House(#[from] ProcgenError),
+    /// A house or an episode could not be set up.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// An observation could not be built.
+    #[error(transparent)]
+    Obs(#[from] ObsError),
+    /// The policy's forward pass failed.
+    #[error("evaluation: tensor operation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The worlds of houses `first..first + count` of `split` (e.g. `Split::Test` for new houses).
+pub fn load_houses(split: Split, first: u64, count: u64) -> Result<Vec<Arc<World>>, EvalError> {
+    (first..first + count).map(|i| Ok(Arc::new(World::new(generate_split(split, i)?)?))).collect()
+}
+
+/// SplitMix64 of `x`, to derive independent seeds.
+fn mix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// Runs `cfg.episodes_per_house` episodes of `policy` in each world (all episodes of a house step
+/// together, so the network sees one batch per step); `policy_cfg` shapes the observations.
+pub fn evaluate(
+    policy: &EvalPolicy<'_>,
+    policy_cfg: &PolicyConfig,
+    worlds: &[Arc<World>],
+    cfg: &EvalConfig,
+) -> Result<(EvalReport, Vec<EpisodeRecord>), EvalError> {
+    let camera = Camera { width: policy_cfg.image_size, height: policy_cfg.image_size, ..Camera::default() };
+    let episode = EpisodeConfig {
+        max_steps: cfg.max_steps,
+        min_distance: cfg.min_distance,
+        goal: cfg.goal,
+        ..EpisodeConfig::default()
+    };
+    let device = Device::Cpu;
+    let mut records = Vec::with_capacity(worlds.len() * cfg.episodes_per_house);
+    for (h, world) in worlds.iter().enumerate() {
+        let seed = |e: usize| mix(mix(cfg.seed ^ mix(h as u64)) ^ e as u64);
+        let mut envs = (0..cfg.episodes_per_house)
+            .map(|e| Env::new(world.clone(), camera, episode.clone(), seed(e)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut rngs: Vec<ChaCha8Rng> =
+            (0..envs.len()).map(|e| ChaCha8Rng::seed_from_u64(mix(seed(e) ^ 0x5EED))).collect();
+        let mut active: Vec<usize> = (0..envs.len()).collect();
+        while !active.is_empty() {
+            let actions: Vec<Action> = match policy {
+                EvalPolicy::Greedy(model) => {
+                    let obs = active
+                        .iter()
+                        .map(|&i| ground_truth(&envs[i], policy_cfg, &cfg.obs))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    let out = model.net.forward(&batch_input(policy_cfg, &obs, &device)?)?;
+                    let best = out.logits.argmax(1)?.to_vec1::<u32>()?;
+                    best.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect()
+                }
+                EvalPolicy::Random => {
+                    active.iter().map(|&i| Action::ALL[rngs[i].random_range(0..Action::ALL.len())]).collect()
+                }
+                EvalPolicy::Oracle => active
+                    .iter()
+                    .map(|&i| envs[i].optimal_actions().first().copied().unwrap_or(Action::RotateLeft))
+                    .collect(),
+            };
+            let mut still = Vec::with_capacity(active.len());
+            for (&i, a) in active.iter().zip(actions) {
+                if envs[i].step(a).done {
+                    let s = envs[i].stats();
+                    records.push(EpisodeRecord {
+                        house: h,
+                        success: s.success,
+                        length: s.steps,
+                        min_steps: s.min_steps,
+                        episode_return: s.ret,
+                    });
+                } else {
+                    still.push(i);
+                }
+            }
+            active = still;
+        }
+        tracing::debug!(house = h, episodes = envs.len(), "evaluated a house");
+    }
+    records.sort_by_key(|r| (r.house, r.min_steps, r.length));
+    Ok((EvalReport::from_episodes(&records), records))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cogmap_models::nets::PolicyVariant;
+
+    fn rec(success: bool, length: u32, min_steps: u32) -> EpisodeRecord {
+        EpisodeRecord { house: 0, success, length, min_steps, episode_return: 1.0 }
+    }
+
+    #[test]
+    fn report_figures_by_hand() {
+        // Successes in 10 (ms 10), 25 (ms 10), 9 (ms 3); a failure of 1000 steps (ms 7).
+        let r =
+            EvalReport::from_episodes(&[rec(true, 10, 10), rec(true, 25, 10), rec(true, 9, 3), rec(false, 1000, 7)]);
+        assert_eq!(r.success_within_ms, [0.25, 0.25, 0.75, 0.75, 0.75]);
+        assert_eq!(r.success_rate, 0.75);
+        assert!((r.spl - (1.0 + 0.4 + 1.0 / 3.0) / 4.0).abs() < 1e-12);
+        assert_eq!(r.average_length, 1044.0 / 4.0);
+        assert_eq!(r.episodes, 4);
+        let empty = EvalReport::from_episodes(&[]);
+        assert_eq!((empty.spl, empty.episodes), (0.0, 0));
+    }
+
+    fn cfg() -> (PolicyConfig, EvalConfig) {
+        (
+            PolicyConfig::tiny(PolicyVariant::Ours),
+            EvalConfig { episodes_per_house: 3, max_steps: 60, seed: 9, ..EvalConfig::default() },
+        )
+    }
+
+    #[test]
+    fn the_oracle_scores_perfectly_and_random_does_not() {
+        let worlds = load_houses(Split::Test, 0, 1).unwrap();
+        let (pc, ec) = cfg();
+        let (oracle, orecs) = evaluate(&EvalPolicy::Oracle, &pc, &worlds, &ec).unwrap();
+        assert_eq!(oracle.episodes, 3);
+        assert_eq!(oracle.success_within_ms, [1.0; 5]);
+        assert!((oracle.spl - 1.0).abs() < 1e-12);
+        let mean_ms = orecs.iter().map(|r| f64::from(r.min_steps)).sum::<f64>() / 3.0;
+        assert!((oracle.average_length - mean_ms).abs() < 1e-12);
+        let (random, rrecs) = evaluate(&EvalPolicy::Random, &pc, &worlds, &ec).unwrap();
+        let mut a: Vec<u32> = orecs.iter().map(|r| r.min_steps).collect();
+        let mut b: Vec<u32> = rrecs.iter().map(|r| r.min_steps).collect();
+        a.sort();
+        b.sort();
+        assert_eq!(a, b, "every policy gets the same starts");
+        assert!(random.spl < 1.0);
+        assert!(random.success_within_ms.windows(2).all(|w| w[0] <= w[1]));
+        assert_eq!(evaluate(&EvalPolicy::Random, &pc, &worlds, &ec).unwrap().0, random, "seeded");
+    }
+
+    #[test]
+    fn the_greedy_policy_runs_on_ground_truth() {
+        let worlds = load_houses(Split::Val, 1, 1).unwrap();
+        let (pc, ec) = cfg();
+        let model = Model::<Policy>::new(&pc, 4, &Device::Cpu).unwrap();
+        let (r, recs) = evaluate(&EvalPolicy::Greedy(&model), &pc, &worlds, &ec).unwrap();
+        assert_eq!((r.episodes, recs.len()), (3, 3));
+        assert!(recs.iter().all(|x| x.length <= 60 && (x.success || x.length == 60)));
+        assert_eq!(evaluate(&EvalPolicy::Greedy(&model), &pc, &worlds, &ec).unwrap().0, r);
+    }
+}

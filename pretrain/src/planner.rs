@@ -1,0 +1,181 @@
+//! The planner's task (thesis §4.4): 3-scale egocentric semantic maps and a one-hot target to the
+//! oracle's action, softmax cross-entropy; and the planner as a greedy policy over ground-truth
+//! semantic maps in simulator episodes.
+
+use candle_core::{Device, Tensor};
+use cogmap_dataset::PlannerSamples;
+use cogmap_env::episode::Env;
+use cogmap_env::nav::{Action, State};
+use cogmap_env::render::Pose;
+use cogmap_env::scene::Scene;
+use cogmap_env::topdown::semantic_pyramid;
+use cogmap_models::loss::class_cross_entropy;
+use cogmap_models::nets::planner::{PlannerInput, PlannerOutput};
+use cogmap_models::nets::{Model, Planner, PlannerConfig, one_hot};
+use rayon::prelude::*;
+
+use crate::batch::planner_batch;
+use crate::error::{PretrainError, Result};
+use crate::eval::Policy;
+use crate::trainer::{Metrics, Task};
+
+const EVAL_BATCH: usize = 128;
+
+/// Checks that samples fit a planner configuration.
+pub fn check_fit(s: &PlannerSamples, cfg: &PlannerConfig, what: &str) -> Result<()> {
+    if s.classes != cfg.num_classes || s.cells != cfg.map_size || cfg.scale_extents_m.len() != 3 {
+        return Err(PretrainError::Mismatch(format!(
+            "{what}: {} classes on {} cells, the planner takes {} classes on {} cells at {} scales",
+            s.classes,
+            s.cells,
+            cfg.num_classes,
+            cfg.map_size,
+            cfg.scale_extents_m.len()
+        )));
+    }
+    if s.n == 0 {
+        return Err(PretrainError::Mismatch(format!("{what} has no samples")));
+    }
+    Ok(())
+}
+
+/// Scales the value-iteration kernels of a freshly initialised planner by `factor`. With the
+/// Kaiming bound of a 2-channel 3x3 kernel the value map can grow by a factor of ~2.5 per
+/// iteration, so K = 15 iterations start with values (and losses) in the thousands; a damped
+/// kernel starts contractive and lets training find the discount itself.
+pub fn damp_value_iteration(model: &Model<Planner>, factor: f64) -> Result<()> {
+    let data = model.varmap().data().lock().map_err(|_| PretrainError::Config("the VarMap lock is poisoned".into()))?;
+    for (name, var) in data.iter() {
+        if name.ends_with(".vi.weight") {
+            var.set(&(var.as_tensor() * factor)?)?;
+        }
+    }
+    Ok(())
+}
+
+/// Arg-max actions of a batch of logits.
+fn argmax(logits: &Tensor) -> Result<Vec<u32>> {
+    Ok(logits.argmax(1)?.to_vec1::<u32>()?)
+}
+
+/// Training and validation samples of the planner.
+pub struct PlannerTask {
+    /// Training samples.
+    pub train: PlannerSamples,
+    /// Held-out samples (validation houses).
+    pub val: PlannerSamples,
+    /// Where tensors live.
+    pub device: Device,
+}
+
+impl Task for PlannerTask {
+    type Net = Planner;
+
+    fn len(&self) -> usize {
+        self.train.n
+    }
+
+    fn loss(&self, net: &Planner, idx: &[usize], mirror: &[bool]) -> Result<Tensor> {
+        let b = planner_batch(&self.train, idx, mirror, &self.device)?;
+        Ok(class_cross_entropy(&net.forward(&b.input)?.logits, &b.actions)?)
+    }
+
+    fn validate(&self, net: &Planner) -> Result<Metrics> {
+        let (mut optimal, mut labelled, mut loss) = (0usize, 0usize, 0f64);
+        let all: Vec<usize> = (0..self.val.n).collect();
+        for chunk in all.chunks(EVAL_BATCH) {
+            let b = planner_batch(&self.val, chunk, &vec![false; chunk.len()], &self.device)?;
+            let logits = net.forward(&b.input)?.logits;
+            loss += f64::from(class_cross_entropy(&logits, &b.actions)?.to_scalar::<f32>()?) * chunk.len() as f64;
+            let want = b.actions.to_vec1::<u32>()?;
+            for (k, a) in argmax(&logits)?.into_iter().enumerate() {
+                optimal += usize::from(b.optimal[k * 6 + a as usize] != 0);
+                labelled += usize::from(a == want[k]);
+            }
+        }
+        let n = self.val.n.max(1) as f64;
+        Ok(Metrics::from([
+            ("action_accuracy".to_string(), optimal as f64 / n),
+            ("label_accuracy".to_string(), labelled as f64 / n),
+            ("loss".to_string(), loss / n),
+        ]))
+    }
+
+    fn primary_metric(&self) -> &'static str {
+        "action_accuracy"
+    }
+}
+
+/// The planner's input at agent states: the ground-truth semantic pyramid of each (scene, state),
+/// class axis first, with the one-hot target classes.
+pub fn observe(scenes: &[(&Scene, State, u8)], classes: usize, cells: usize, device: &Device) -> Result<PlannerInput> {
+    let one = cells * cells * classes;
+    let per: Vec<Vec<f32>> = scenes
+        .par_iter()
+        .map(|&(scene, state, _)| {
+            let mut raw = vec![0u8; 3 * one];
+            semantic_pyramid(scene, Pose::from(state), cells, &mut raw);
+            // cell-major (i, j, class) to class-first (class, i, j), per scale
+            let mut out = vec![0f32; 3 * one];
+            for s in 0..3 {
+                let (src, dst) = (&raw[s * one..(s + 1) * one], &mut out[s * one..(s + 1) * one]);
+                for cell in 0..cells * cells {
+                    for c in 0..classes {
+                        dst[c * cells * cells + cell] = f32::from(src[cell * classes + c]);
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let b = scenes.len();
+    let mut maps = Vec::with_capacity(3);
+    for s in 0..3 {
+        let mut v = Vec::with_capacity(b * one);
+        for p in &per {
+            v.extend_from_slice(&p[s * one..(s + 1) * one]);
+        }
+        maps.push(Tensor::from_vec(v, (b, classes, cells, cells), device)?);
+    }
+    let targets: Vec<u32> = scenes.iter().map(|&(_, _, t)| u32::from(t)).collect();
+    Ok(PlannerInput { maps, target: one_hot(&targets, classes, device)? })
+}
+
+/// The planner as a greedy policy: the arg-max of its logits on the ground-truth maps.
+pub struct PlannerPolicy<'a> {
+    /// The network.
+    pub net: &'a Planner,
+    /// Where tensors live.
+    pub device: Device,
+}
+
+impl PlannerPolicy<'_> {
+    /// The planner's outputs at the current states of `envs`.
+    pub fn outputs(&self, envs: &[&Env]) -> Result<PlannerOutput> {
+        let cfg = cogmap_models::nets::Network::config(self.net);
+        let obs: Vec<(&Scene, State, u8)> =
+            envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect();
+        let input = observe(&obs, cfg.num_classes, cfg.map_size, &self.device)?;
+        Ok(self.net.forward(&input)?)
+    }
+
+    /// The greedy actions at given (scene, state, target class) triples.
+    pub fn actions_at(&self, obs: &[(&Scene, State, u8)]) -> Result<Vec<Action>> {
+        let cfg = cogmap_models::nets::Network::config(self.net);
+        let mut out = Vec::with_capacity(obs.len());
+        for chunk in obs.chunks(EVAL_BATCH) {
+            let input = observe(chunk, cfg.num_classes, cfg.map_size, &self.device)?;
+            let logits = self.net.forward(&input)?.logits;
+            out.extend(argmax(&logits)?.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::MoveForward)));
+        }
+        Ok(out)
+    }
+}
+
+impl Policy for PlannerPolicy<'_> {
+    fn act(&mut self, _ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>> {
+        let obs: Vec<(&Scene, State, u8)> =
+            envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect();
+        self.actions_at(&obs)
+    }
+}

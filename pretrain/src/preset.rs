@@ -1,0 +1,210 @@
+//! Presets: a dataset, a network size and a training schedule per network, chosen so that
+//! `quick` runs the whole pipeline (dataset, training, validation on held-out houses) within 30
+//! minutes on 2 cores, and `full` trains longer on more houses.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use cogmap_dataset::{DatasetSpec, Kind, SampleConfig, Split};
+use cogmap_models::nets::planner::FuserKind;
+use cogmap_models::nets::{MapperConfig, PlannerConfig, SegmenterConfig};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::error::{PretrainError, Result};
+use crate::progress::Progress;
+use crate::run::{EpisodeOptions, NetConfig, RunConfig, ValConfig, run};
+use crate::trainer::TrainConfig;
+
+/// A named preset.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// At most 30 minutes on 2 cores, dataset included.
+    Quick,
+    /// A longer run on more data (a few hours on 2 cores).
+    Full,
+}
+
+impl FromStr for Preset {
+    type Err = PretrainError;
+
+    fn from_str(s: &str) -> Result<Preset> {
+        match s {
+            "quick" => Ok(Preset::Quick),
+            "full" => Ok(Preset::Full),
+            other => Err(PretrainError::Config(format!("unknown preset {other:?} (expected quick or full)"))),
+        }
+    }
+}
+
+/// Command-line values that replace a preset's (or the defaults').
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// Training steps.
+    pub steps: Option<u64>,
+    /// Batch size.
+    pub batch: Option<usize>,
+    /// Peak learning rate.
+    pub lr: Option<f64>,
+    /// Seed of weights, data order and augmentation.
+    pub seed: Option<u64>,
+    /// Held-out validation houses.
+    pub val_houses: Option<usize>,
+    /// Validation interval.
+    pub eval_every: Option<u64>,
+    /// Checkpoint interval.
+    pub checkpoint_every: Option<u64>,
+    /// The planner's fuser.
+    pub fuser: Option<FuserKind>,
+    /// Planner episodes per setting.
+    pub episodes: Option<usize>,
+}
+
+impl Overrides {
+    /// Applies the overrides to a run configuration.
+    pub fn apply(&self, cfg: &mut RunConfig) {
+        let t = &mut cfg.train;
+        if let Some(v) = self.steps {
+            t.steps = v;
+        }
+        if let Some(v) = self.batch {
+            t.batch = v;
+        }
+        if let Some(v) = self.lr {
+            t.lr = v;
+        }
+        if let Some(v) = self.seed {
+            t.seed = v;
+        }
+        if let Some(v) = self.eval_every {
+            t.eval_every = v;
+        }
+        if let Some(v) = self.checkpoint_every {
+            t.checkpoint_every = v;
+        }
+        if let Some(v) = self.val_houses {
+            cfg.val.houses = v;
+        }
+        if let Some(v) = self.episodes {
+            cfg.episodes.count = v;
+        }
+        if let (Some(f), NetConfig::Planner(p)) = (self.fuser, &mut cfg.net) {
+            p.fuser = f;
+        }
+    }
+}
+
+/// The defaults of a run on an existing dataset (no preset).
+pub fn default_run(kind: Kind, data: PathBuf, out: PathBuf) -> RunConfig {
+    let mut val = ValConfig::default();
+    if kind == Kind::Planner {
+        val.samples_per_house = 200;
+    }
+    RunConfig {
+        data,
+        out,
+        net: NetConfig::default_for(kind),
+        train: TrainConfig::default(),
+        val,
+        episodes: EpisodeOptions::default(),
+    }
+}
+
+/// A preset: the dataset to write and the run on it.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// The training dataset.
+    pub dataset: DatasetSpec,
+    /// The run (its `data` is `OUT/data`).
+    pub run: RunConfig,
+}
+
+/// The plan of a preset for a network, writing into `out`.
+pub fn plan(kind: Kind, preset: Preset, out: &Path) -> Plan {
+    let data = out.join("data");
+    let sample = SampleConfig::default();
+    let dataset = |houses, samples_per_house| DatasetSpec {
+        kind,
+        split: Split::Train,
+        first_house: 0,
+        houses,
+        samples_per_house,
+        seed: 7,
+        sample: sample.clone(),
+    };
+    let quick = preset == Preset::Quick;
+    let mut run = default_run(kind, data, out.to_path_buf());
+    let spec = match kind {
+        Kind::Mapper => {
+            run.net = NetConfig::Mapper(MapperConfig::default());
+            run.train = TrainConfig {
+                steps: if quick { 1600 } else { 8000 },
+                batch: 24,
+                lr: 2e-3,
+                eval_every: 400,
+                checkpoint_every: 400,
+                ..TrainConfig::default()
+            };
+            run.val = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::default() };
+            if quick { dataset(60, 100) } else { dataset(200, 100) }
+        }
+        Kind::Segmenter => {
+            run.net = NetConfig::Segmenter(SegmenterConfig::default());
+            run.train = TrainConfig {
+                steps: if quick { 2600 } else { 10000 },
+                batch: 32,
+                lr: 2e-3,
+                eval_every: if quick { 650 } else { 1000 },
+                checkpoint_every: if quick { 650 } else { 1000 },
+                class_balance: 0.5,
+                ..TrainConfig::default()
+            };
+            run.val = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::default() };
+            if quick { dataset(80, 80) } else { dataset(200, 100) }
+        }
+        Kind::Planner => {
+            // quick: a narrower fuser and 10 value iterations per scale (default 32 and 15)
+            run.net = NetConfig::Planner(if quick {
+                PlannerConfig { fuser_hidden: 16, vi_iterations: 10, ..PlannerConfig::default() }
+            } else {
+                PlannerConfig::default()
+            });
+            run.train = TrainConfig {
+                steps: if quick { 1000 } else { 6000 },
+                batch: 32,
+                lr: 2e-3,
+                eval_every: 250,
+                checkpoint_every: 250,
+                ..TrainConfig::default()
+            };
+            run.val = ValConfig { houses: 10, samples_per_house: 60, ..ValConfig::default() };
+            run.episodes = EpisodeOptions { count: if quick { 40 } else { 200 }, ..EpisodeOptions::default() };
+            if quick { dataset(20, 300) } else { dataset(80, 400) }
+        }
+    };
+    Plan { dataset: spec, run }
+}
+
+/// Writes (or resumes writing) the preset's dataset into `OUT/data`, then runs it.
+pub fn run_plan(plan: &Plan, progress: &mut dyn Progress) -> Result<Value> {
+    let started = std::time::Instant::now();
+    let data = &plan.run.data;
+    std::fs::create_dir_all(data).map_err(|source| PretrainError::Io { path: data.clone(), source })?;
+    progress.begin("dataset houses", plan.dataset.houses as u64, 0);
+    cogmap_dataset::write(&plan.dataset, data, &mut |done, _| progress.advance(done as u64, ""))?;
+    progress.end();
+    let dataset_seconds = started.elapsed().as_secs_f64();
+    let mut result = run(&plan.run, progress)?;
+    if let Some(obj) = result.as_object_mut() {
+        let round = |s: f64| (s * 10.0).round() / 10.0;
+        obj.insert("dataset_seconds".into(), Value::from(round(dataset_seconds)));
+        obj.insert("total_seconds".into(), Value::from(round(started.elapsed().as_secs_f64())));
+        let path = plan.run.out.join(crate::run::RESULT_FILE);
+        let bytes =
+            serde_json::to_vec_pretty(&result).map_err(|source| PretrainError::Json { path: path.clone(), source })?;
+        cogmap_env::util::write_atomic(&path, &bytes)
+            .map_err(|source| PretrainError::Io { path: path.clone(), source })?;
+    }
+    Ok(result)
+}

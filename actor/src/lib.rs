@@ -1,10 +1,13 @@
-//! cogmap's actor as a transport-free library: it drives a batch of in-process environments,
-//! builds the policy's ground-truth observations ([`cogmap_learner::obs`]), runs one batched
+//! cogmap's actor as a transport-free library: it drives an [`EnvBatch`] (in-process environments,
+//! [`LocalEnvs`], or environments on env-servers, [`RemoteEnvs`]) whose observations are the
+//! policy's ground-truth planes ([`cogmap_learner::obs`]), runs one batched
 //! forward pass per step with its [`PolicyReplica`], samples actions with a seeded RNG, and every
 //! `chunk_steps` steps per environment hands one encoded [`Chunk`] per environment to a
 //! [`ChunkSink`]. Between chunks it polls a [`WeightSource`] (never blocking, never going back to
 //! an older version). The transports (iceoryx2, gRPC) are the `cogmap_link` types behind those
 //! two traits, so the loop is tested with in-memory ones.
+
+pub mod envs;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -14,14 +17,18 @@ use candle_core::Device;
 use cogmap_env::episode::{Env, EnvError, EpisodeConfig, World};
 use cogmap_env::nav::Action;
 use cogmap_env::render::Camera;
-use cogmap_learner::obs::{ObsError, ObsSpec, batch_input, ground_truth};
-use cogmap_learner::{
-    Chunk, ChunkBuilder, ChunkError, ChunkHeader, EpisodeSummary, LearnerError, PolicyReplica, WeightsSnapshot,
-};
+use cogmap_env::service::client::ClientError;
+use cogmap_env::service::pool::env_seed;
+use cogmap_learner::obs::{ObsError, ObsSpec, batch_input};
+use cogmap_learner::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, LearnerError, PolicyReplica, WeightsSnapshot};
 use cogmap_link::{ChunkSink, LinkError, Reconnect, WeightSource};
 use cogmap_models::nets::PolicyConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+pub use envs::{
+    EnvBatch, EnvServerAddr, LocalEnvs, Planes, RemoteConfig, RemoteEnvs, Stepped, Transition, episode_seed,
+};
 
 /// Why the actor could not be built or could not go on.
 #[derive(Debug, thiserror::Error)]
@@ -47,6 +54,15 @@ pub enum ActorError {
     /// The chunk channel failed for good.
     #[error("chunk channel: {0}")]
     Link(#[from] LinkError),
+    /// An env-server failed in a way reconnecting does not mend (or could not be reached at
+    /// the start).
+    #[error("env-server {addr}: {source}")]
+    EnvServer {
+        /// The server ("ipc:NAME" or "grpc:ADDR").
+        addr: String,
+        /// What went wrong.
+        source: ClientError,
+    },
 }
 
 /// Everything that shapes an actor.
@@ -77,8 +93,10 @@ pub fn mix(mut x: u64) -> u64 {
     x ^ (x >> 31)
 }
 
-/// `count` environments over `worlds` (environment `i` in world `i % worlds.len()`), each with its
-/// own episode seed derived from `seed` and `actor_id`, rendering the policy's image size.
+/// `count` environments over `worlds` (environment `i` in world `i % worlds.len()`), environment
+/// `i` seeded with `env_seed(episode_seed(seed, actor_id), i)` (the seeds an env-server gives the
+/// environments of one create call with seed `episode_seed(seed, actor_id)`), rendering the
+/// policy's image size.
 pub fn make_envs(
     worlds: &[Arc<World>],
     policy: &PolicyConfig,
@@ -93,7 +111,7 @@ pub fn make_envs(
     let camera = Camera { width: policy.image_size, height: policy.image_size, ..Camera::default() };
     (0..count)
         .map(|i| {
-            let s = mix(mix(seed ^ mix(actor_id)) ^ i as u64);
+            let s = env_seed(episode_seed(seed, actor_id), i as u64);
             Ok(Env::new(worlds[i % worlds.len()].clone(), camera, episode.clone(), s)?)
         })
         .collect()
@@ -114,12 +132,16 @@ pub struct ActorStats {
     pub chunks_lost: u64,
     /// Weight broadcasts applied.
     pub weight_updates: u64,
+    /// Times the environments were lost and built again (an env-server went away).
+    pub env_restarts: u64,
+    /// Environment steps dropped with the chunks in progress at those times.
+    pub steps_discarded: u64,
 }
 
 /// The actor: a batch of environments, a policy replica, one chunk builder per environment.
 pub struct Actor {
     cfg: ActorConfig,
-    envs: Vec<Env>,
+    envs: Box<dyn EnvBatch>,
     obs: Vec<Vec<Vec<f32>>>,
     builders: Vec<ChunkBuilder>,
     replica: PolicyReplica,
@@ -131,13 +153,25 @@ pub struct Actor {
 
 impl std::fmt::Debug for Actor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Actor").field("cfg", &self.cfg).field("stats", &self.stats).finish()
+        f.debug_struct("Actor")
+            .field("cfg", &self.cfg)
+            .field("envs", &self.envs.describe())
+            .field("stats", &self.stats)
+            .finish()
     }
 }
 
 impl Actor {
-    /// An actor over `envs` (at least one), with replica weights from `cfg.weight_seed`.
+    /// An actor over in-process `envs` (at least one), with replica weights from
+    /// `cfg.weight_seed`.
     pub fn new(cfg: ActorConfig, envs: Vec<Env>) -> Result<Self, ActorError> {
+        let batch = LocalEnvs::new(envs, cfg.policy.clone(), cfg.obs);
+        Self::with_envs(cfg, Box::new(batch))
+    }
+
+    /// An actor over any batch of environments (at least one), with replica weights from
+    /// `cfg.weight_seed`.
+    pub fn with_envs(cfg: ActorConfig, mut envs: Box<dyn EnvBatch>) -> Result<Self, ActorError> {
         if envs.is_empty() {
             return Err(ActorError::Config("an actor needs at least one environment".into()));
         }
@@ -146,8 +180,11 @@ impl Actor {
         }
         let device = Device::Cpu;
         let replica = PolicyReplica::new(&cfg.policy, cfg.weight_seed, &device)?;
-        let obs = envs.iter().map(|e| ground_truth(e, &cfg.policy, &cfg.obs)).collect::<Result<Vec<_>, _>>()?;
-        let builders = envs.iter().map(|_| ChunkBuilder::new(&cfg.policy, cfg.chunk_steps)).collect();
+        let obs = envs.observations()?;
+        if obs.len() != envs.len() {
+            return Err(ActorError::Config(format!("{} observations for {} environments", obs.len(), envs.len())));
+        }
+        let builders = (0..envs.len()).map(|_| ChunkBuilder::new(&cfg.policy, cfg.chunk_steps)).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed ^ mix(cfg.actor_id)));
         rng.set_stream(cfg.incarnation);
         Ok(Self { cfg, envs, obs, builders, replica, rng, sequence: 0, stats: ActorStats::default(), device })
@@ -156,6 +193,11 @@ impl Actor {
     /// The configuration.
     pub fn config(&self) -> &ActorConfig {
         &self.cfg
+    }
+
+    /// Where the environments run ("local", "ipc:NAME", "grpc:ADDR", ...).
+    pub fn env_source(&self) -> String {
+        self.envs.describe()
     }
 
     /// What the actor has done so far.
@@ -202,44 +244,74 @@ impl Actor {
         }
     }
 
-    /// Runs `chunk_steps` steps in every environment (one batched forward pass per step) and
-    /// returns one chunk per environment, headers numbered consecutively.
+    /// Runs `chunk_steps` steps in every environment (one batched forward pass and one batched
+    /// environment step per step) and returns one chunk per environment, headers numbered
+    /// consecutively.
     pub fn collect(&mut self) -> Result<Vec<Chunk>, ActorError> {
+        self.collect_until(&AtomicBool::new(false))
+    }
+
+    /// [`Actor::collect`], giving up (with no chunks) when `stop` is set while lost
+    /// environments are being rebuilt. When environments are rebuilt, the steps of the chunks in
+    /// progress are dropped and the chunks start again from the new observations: a chunk never
+    /// spans two incarnations of an environment.
+    pub fn collect_until(&mut self, stop: &AtomicBool) -> Result<Vec<Chunk>, ActorError> {
         let policy = self.cfg.policy.clone();
         let version = self.weight_version();
-        for _ in 0..self.cfg.chunk_steps {
+        let n = self.envs.len();
+        let mut done = 0;
+        while done < self.cfg.chunk_steps {
             let input = batch_input(&policy, &self.obs, &self.device)?;
             let out = self.replica.model().net.forward(&input)?;
             let logits = out.logits.to_vec2::<f32>()?;
             let values = out.value.to_vec1::<f32>()?;
-            for (i, env) in self.envs.iter_mut().enumerate() {
+            let mut actions = Vec::with_capacity(n);
+            let mut picked = Vec::with_capacity(n);
+            for i in 0..n {
                 let row = logits.get(i).ok_or_else(|| ActorError::Config("policy returned too few rows".into()))?;
                 let (a, logp) = sample(row, &mut self.rng);
                 let action = Action::from_index(a as u32)
                     .ok_or_else(|| ActorError::Config(format!("the policy has action {a}; the simulator has 6")))?;
-                let r = env.step(action);
-                self.stats.steps += 1;
-                let end = r.done.then(|| {
-                    let s = env.stats();
-                    EpisodeSummary {
-                        episode_return: s.ret,
-                        length: s.steps,
-                        success: s.success,
-                        min_steps: s.min_steps,
+                actions.push(action);
+                picked.push((a as u8, logp, values.get(i).copied().unwrap_or(0.0)));
+            }
+            match self.envs.step(&actions, stop)? {
+                Stepped::Moved(transitions) => {
+                    if transitions.len() != n {
+                        return Err(ActorError::Config(format!(
+                            "{} transitions for {n} environments",
+                            transitions.len()
+                        )));
                     }
-                });
-                if let Some(e) = &end {
-                    self.stats.episodes += 1;
-                    self.stats.successes += u64::from(e.success);
-                    env.reset()?;
+                    for (i, (t, (a, logp, value))) in transitions.into_iter().zip(picked).enumerate() {
+                        self.stats.steps += 1;
+                        if let Some(e) = &t.end {
+                            self.stats.episodes += 1;
+                            self.stats.successes += u64::from(e.success);
+                        }
+                        self.builders[i].push(&self.obs[i], a, t.reward, logp, value, t.end)?;
+                        self.obs[i] = t.next;
+                    }
+                    done += 1;
                 }
-                let next = ground_truth(env, &policy, &self.cfg.obs)?;
-                let value = values.get(i).copied().unwrap_or(0.0);
-                self.builders[i].push(&self.obs[i], a as u8, r.reward, logp, value, end)?;
-                self.obs[i] = next;
+                Stepped::Restarted(obs) => {
+                    if obs.len() != n {
+                        return Err(ActorError::Config(format!("{} observations for {n} environments", obs.len())));
+                    }
+                    self.stats.env_restarts += 1;
+                    self.stats.steps_discarded += (done * n) as u64;
+                    tracing::warn!(
+                        discarded_steps = done * n,
+                        "environments rebuilt; the chunks in progress are dropped"
+                    );
+                    self.obs = obs;
+                    self.builders = (0..n).map(|_| ChunkBuilder::new(&policy, self.cfg.chunk_steps)).collect();
+                    done = 0;
+                }
+                Stepped::Stopped => return Ok(Vec::new()),
             }
         }
-        let mut chunks = Vec::with_capacity(self.envs.len());
+        let mut chunks = Vec::with_capacity(n);
         for (i, b) in self.builders.iter_mut().enumerate() {
             let header = ChunkHeader {
                 actor_id: self.cfg.actor_id,
@@ -296,7 +368,10 @@ impl Actor {
         let mut round = 0u64;
         while !stop.load(Ordering::Acquire) && max_rounds.is_none_or(|m| round < m) {
             self.poll_weights(weights);
-            let chunks = self.collect()?;
+            let chunks = self.collect_until(stop)?;
+            if chunks.is_empty() {
+                break;
+            }
             let sent_before = self.stats.chunks_sent;
             for chunk in &chunks {
                 if stop.load(Ordering::Acquire) {

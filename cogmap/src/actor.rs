@@ -1,6 +1,6 @@
-//! `cogmap actor`: drives a batch of in-process environments on the preset's training houses,
-//! runs batched policy inference and streams trajectory chunks to a learner (iceoryx2 or gRPC),
-//! following its weight broadcasts. Stops on Ctrl-C / SIGTERM (or, with `--exit-on-stdin-eof`,
+//! `cogmap actor`: drives a batch of environments on the preset's training houses (in process,
+//! or on env-servers with `--env-ipc NAME` / `--env-grpc ADDR`), runs batched policy inference
+//! and streams trajectory chunks to a learner (iceoryx2 or gRPC), following its weight broadcasts. Stops on Ctrl-C / SIGTERM (or, with `--exit-on-stdin-eof`,
 //! when its standard input closes: how `cogmap train` stops its actors).
 
 use std::io::Read;
@@ -10,7 +10,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cogmap_actor::{Actor, ActorConfig, make_envs};
+use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
 use cogmap_env::procgen::Split;
 use cogmap_learner::eval::load_houses;
 use cogmap_learner::obs::ObsSpec;
@@ -54,6 +54,14 @@ pub struct ActorArgs {
     /// Stop when standard input closes.
     #[arg(long)]
     exit_on_stdin_eof: bool,
+    /// Drive environments on the env-server at this gRPC address (repeatable; the environments
+    /// are split over all servers given). Without --env-grpc / --env-ipc they run in process.
+    #[arg(long, value_name = "ADDR")]
+    env_grpc: Vec<String>,
+    /// Drive environments on the env-server serving this iceoryx2 service name (this host;
+    /// repeatable).
+    #[arg(long, value_name = "NAME")]
+    env_ipc: Vec<String>,
 }
 
 /// Runs `cogmap actor`.
@@ -66,19 +74,45 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         Some(i) => i,
         None => SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64),
     };
-    let worlds = load_houses(Split::Train, 0, houses).context("generating the training houses")?;
-    let envs =
-        make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
     let cfg = ActorConfig {
         actor_id: args.id,
         incarnation,
         chunk_steps: preset.chunk_steps,
         seed: args.seed,
-        policy,
+        policy: policy.clone(),
         weight_seed: preset.learner.seed,
         obs: ObsSpec::default(),
     };
-    let mut actor = Actor::new(cfg, envs).context("building the actor")?;
+    let servers: Vec<EnvServerAddr> = args
+        .env_grpc
+        .iter()
+        .map(|a| EnvServerAddr::Grpc(a.clone()))
+        .chain(args.env_ipc.iter().map(|n| EnvServerAddr::Ipc(n.clone())))
+        .collect();
+    let mut actor = if servers.is_empty() {
+        let worlds = load_houses(Split::Train, 0, houses).context("generating the training houses")?;
+        let envs =
+            make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
+        Actor::new(cfg, envs).context("building the actor")?
+    } else {
+        let remote = RemoteEnvs::connect(RemoteConfig {
+            servers,
+            envs,
+            houses,
+            episode: preset.episode.clone(),
+            seed: episode_seed(args.seed, args.id),
+            policy,
+            obs: cfg.obs,
+            reconnect: Reconnect {
+                min_delay: Duration::from_millis(50),
+                max_delay: Duration::from_secs(2),
+                give_up_after: Duration::from_secs(30),
+            },
+            ipc_timeout: Duration::from_secs(120),
+        })
+        .context("creating the environments on the env-servers")?;
+        Actor::with_envs(cfg, Box::new(remote)).context("building the actor")?
+    };
 
     let stop = Arc::new(AtomicBool::new(false));
     crate::learner::on_shutdown_signal(stop.clone())?;
@@ -130,7 +164,8 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         }
         _ => bail!("give exactly one of --ipc NAME and --grpc ADDR"),
     };
-    tracing::info!(id = args.id, incarnation, houses, "actor running");
+    let env_source = actor.env_source();
+    tracing::info!(id = args.id, incarnation, houses, envs = %env_source, "actor running");
     let stats = actor.run(sink.as_mut(), weights.as_mut(), &stop, args.max_rounds, &reconnect).context("actor loop")?;
     tracing::info!(?stats, "actor stopped");
     println!(
@@ -139,6 +174,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             "actor_id": args.id, "incarnation": incarnation, "steps": stats.steps, "episodes": stats.episodes,
             "successes": stats.successes, "chunks_sent": stats.chunks_sent, "chunks_lost": stats.chunks_lost,
             "weight_updates": stats.weight_updates, "weight_version": actor.weight_version(),
+            "envs": env_source, "env_restarts": stats.env_restarts, "steps_discarded": stats.steps_discarded,
         })
     );
     Ok(())

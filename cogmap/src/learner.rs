@@ -1,6 +1,8 @@
 //! `cogmap learner`: serves the chunk channel and the weight broadcast (iceoryx2 or gRPC), applies
-//! A3C updates as chunks arrive, broadcasts weights, checkpoints every T seconds and at shutdown
-//! (Ctrl-C / SIGTERM), and writes metrics (JSONL, CSV, TensorBoard) and a console progress line.
+//! A3C (or V-trace-corrected) updates as chunks arrive, broadcasts weights, checkpoints every T
+//! seconds and at shutdown (Ctrl-C / SIGTERM), evaluates the greedy policy on validation houses in
+//! the background every S seconds (`eval.jsonl`), and writes metrics (JSONL, CSV, TensorBoard, a
+//! Prometheus endpoint with `--metrics-addr`) and a console progress line.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -9,8 +11,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use cogmap_env::procgen::Split;
 use cogmap_learner::metrics::unix_time;
-use cogmap_learner::{CheckpointDir, CsvWriter, EventWriter, JsonlWriter, Learner, Metrics};
+use cogmap_learner::{
+    ApplyOutcome, CheckpointDir, CsvWriter, EvalJob, Evaluator, EvaluatorConfig, EventWriter, JsonlWriter, Learner,
+    Metrics, PrometheusServer, VtraceConfig,
+};
 use cogmap_link::grpc::{GrpcServerConfig, GrpcWeightPublisher, serve_grpc};
 use cogmap_link::ipc::{IpcChunkServer, IpcServerConfig, IpcWeightConfig, IpcWeightPublisher};
 use cogmap_link::{ChunkQueue, ChunkSource, LinkError, WeightPublisher};
@@ -50,6 +56,66 @@ pub struct LearnerArgs {
     /// Seconds between metrics lines.
     #[arg(long, default_value_t = 2.0)]
     metrics_secs: f64,
+    /// Serve Prometheus metrics on http://ADDR/metrics (host:port, e.g. 127.0.0.1:9100; off unless
+    /// given).
+    #[arg(long, value_name = "ADDR")]
+    metrics_addr: Option<String>,
+    /// Seconds between periodic evaluations of the greedy policy on validation houses, in the
+    /// background (0: off; default: a tenth of the preset's training time).
+    #[arg(long, value_name = "S")]
+    eval_every_secs: Option<f64>,
+    /// Validation houses of each periodic evaluation.
+    #[arg(long, default_value_t = 2)]
+    eval_houses: u64,
+    /// Episodes per house of each periodic evaluation.
+    #[arg(long, default_value_t = 4)]
+    eval_episodes: usize,
+    /// Correct the targets and advantages with V-trace (IMPALA) instead of plain n-step returns
+    /// (also on --resume, whatever the checkpoint had).
+    #[arg(long)]
+    vtrace: bool,
+    /// V-trace's rho-bar (truncation of the importance weights of the targets and the policy
+    /// gradient).
+    #[arg(long, default_value_t = 1.0, requires = "vtrace")]
+    vtrace_rho_bar: f32,
+    /// V-trace's c-bar (truncation of the trace-cutting weights).
+    #[arg(long, default_value_t = 1.0, requires = "vtrace")]
+    vtrace_c_bar: f32,
+}
+
+impl LearnerArgs {
+    /// The V-trace setting these arguments ask for.
+    fn vtrace_config(&self) -> Option<VtraceConfig> {
+        self.vtrace.then_some(VtraceConfig { rho_bar: self.vtrace_rho_bar, c_bar: self.vtrace_c_bar })
+    }
+
+    /// Seconds between periodic evaluations (0: off).
+    fn eval_every(&self, preset: &Preset) -> f64 {
+        self.eval_every_secs.unwrap_or((preset.seconds as f64 / 10.0).max(1.0))
+    }
+
+    fn validate(&self, preset: &Preset) -> Result<()> {
+        for (name, v) in [
+            ("--checkpoint-secs", self.checkpoint_secs),
+            ("--metrics-secs", self.metrics_secs),
+            ("--eval-every-secs", self.eval_every(preset)),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} must be a non-negative number of seconds, got {v}");
+            }
+        }
+        if let Some(s) = self.seconds
+            && !(s.is_finite() && s >= 0.0)
+        {
+            bail!("--seconds must be a non-negative number, got {s}");
+        }
+        if self.eval_every(preset) > 0.0 && (self.eval_houses == 0 || self.eval_episodes == 0) {
+            bail!(
+                "--eval-houses and --eval-episodes must be at least 1 (or turn evaluation off with --eval-every-secs 0)"
+            );
+        }
+        Ok(())
+    }
 }
 
 /// Sets `flag` on Ctrl-C or SIGTERM (from a small background thread).
@@ -123,14 +189,62 @@ fn load_or_new(args: &LearnerArgs, preset: &Preset, ckdir: &CheckpointDir) -> Re
     Learner::new(preset.learner.clone()).context("building the learner")
 }
 
+/// The chunks of one intake round: decoded and applied; bytes that do not decode are refused and
+/// counted as invalid by the learner, like chunks that fail validation.
+fn apply_received(learner: &mut Learner, batch: &[cogmap_link::Chunk]) -> Result<ApplyOutcome> {
+    let encoded = batch.iter().map(|c| {
+        let h = cogmap_learner::ChunkHeader {
+            actor_id: c.header.actor_id,
+            incarnation: c.header.incarnation,
+            sequence: c.header.seq,
+            env_id: 0,
+            weight_version: c.header.weight_version,
+        };
+        (h, &c.payload[..])
+    });
+    learner.apply_encoded(encoded).context("applying chunks")
+}
+
+/// Starts the background evaluator on validation houses `0..--eval-houses` (`None` when off).
+fn start_evaluator(args: &LearnerArgs, preset: &Preset, learner: &Learner) -> Result<Option<Evaluator>> {
+    if args.eval_every(preset) <= 0.0 {
+        return Ok(None);
+    }
+    let cfg = EvaluatorConfig {
+        split: Split::Val,
+        first_house: 0,
+        houses: args.eval_houses,
+        eval: cogmap_learner::EvalConfig { episodes_per_house: args.eval_episodes, ..preset.eval.clone() },
+        policy: learner.config().policy.clone(),
+    };
+    Ok(Some(Evaluator::spawn(cfg).context("starting the periodic evaluation")?))
+}
+
 /// Runs `cogmap learner`.
 pub fn run_learner(args: LearnerArgs) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    on_shutdown_signal(stop.clone())?;
+    run_learner_until(args, &stop)
+}
+
+/// Runs the learner until a budget is reached or `stop` is set.
+fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
     let preset = Preset::by_name(&args.preset)?;
+    args.validate(&preset)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let ckdir = CheckpointDir::new(args.out.join("checkpoints"), 3).context("opening the checkpoints")?;
     let mut learner = load_or_new(&args, &preset, &ckdir)?;
-    let stop = Arc::new(AtomicBool::new(false));
-    on_shutdown_signal(stop.clone())?;
+    let vtrace = args.vtrace_config();
+    if learner.config().vtrace != vtrace {
+        tracing::info!(from = ?learner.config().vtrace, to = ?vtrace, "v-trace setting of this run");
+        learner.set_vtrace(vtrace).context("--vtrace")?;
+    }
+    let prometheus = match &args.metrics_addr {
+        Some(addr) => Some(PrometheusServer::bind(addr).context("--metrics-addr")?),
+        None => None,
+    };
+    let mut evaluator = start_evaluator(&args, &preset, &learner)?;
+    let eval_every = args.eval_every(&preset);
 
     let queue = ChunkQueue::new(preset.batch_chunks * 4);
     let version = learner.version();
@@ -172,12 +286,19 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let mut jsonl = JsonlWriter::append(args.out.join("metrics.jsonl")).context("metrics.jsonl")?;
     let mut csv = CsvWriter::append(args.out.join("metrics.csv")).context("metrics.csv")?;
     let mut events = EventWriter::create(&args.out.join("tb"), unix_time()).context("TensorBoard events")?;
+    let mut eval_log = match evaluator {
+        Some(_) => Some(JsonlWriter::append(args.out.join("eval.jsonl")).context("eval.jsonl")?),
+        None => None,
+    };
     let start = Instant::now();
     let mut metrics = Metrics::new(0.0);
-    let (mut last_ck, mut last_metrics) = (start, start);
-    let mut undecodable = 0u64;
+    if let Some(p) = &prometheus {
+        p.set_snapshot(&metrics.snapshot(0.0, learner.version(), &learner.counters()));
+    }
+    let (mut last_ck, mut last_metrics, mut last_eval) = (start, start, start);
+    let mut last_spl: Option<f64> = None;
     let bar = indicatif::ProgressBar::new_spinner();
-    tracing::info!(version, "learner serving");
+    tracing::info!(version, vtrace = ?learner.config().vtrace, eval_every, "learner serving");
 
     let result = (|| -> Result<()> {
         loop {
@@ -203,25 +324,60 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
                 }
             }
             if !batch.is_empty() {
-                let mut chunks = Vec::with_capacity(batch.len());
-                for c in batch {
-                    match cogmap_learner::Chunk::decode(&c.payload) {
-                        Ok(ch) => chunks.push(ch),
-                        Err(e) => {
-                            undecodable += 1;
-                            tracing::warn!(actor = c.header.actor_id, seq = c.header.seq, "undecodable chunk: {e}");
-                        }
-                    }
-                }
-                let out = learner.apply(chunks).context("applying chunks")?;
-                for (h, why) in &out.refused {
-                    tracing::warn!(actor = h.actor_id, seq = h.sequence, "refused chunk: {why:?}");
-                }
+                let out = apply_received(&mut learner, &batch)?;
                 metrics.record(&out);
                 if out.broadcast_due {
                     let w = learner.weights().context("encoding the weights")?;
                     if let Err(e) = publisher.publish(w.version, &w.bytes) {
                         tracing::warn!("weight broadcast: {e}");
+                    }
+                }
+            }
+            if let Some(ev) = &evaluator {
+                // Whether the thread stopped is read before draining, so that nothing it sent is lost.
+                let stopped = ev.is_stopped();
+                while let Some(r) = ev.try_recv() {
+                    match r {
+                        Ok(p) => {
+                            tracing::info!(
+                                update = p.update,
+                                spl = p.spl,
+                                success = p.success_rate,
+                                length = p.average_length,
+                                secs = p.eval_secs,
+                                "periodic evaluation"
+                            );
+                            if let Some(log) = &mut eval_log {
+                                log.write(&p).context("eval.jsonl")?;
+                            }
+                            metrics.record_eval(&p);
+                            if let Some(prom) = &prometheus {
+                                prom.set_eval(&p);
+                            }
+                            last_spl = Some(p.spl);
+                        }
+                        Err(e) => tracing::warn!("{e}"),
+                    }
+                }
+                if stopped {
+                    tracing::warn!("the periodic evaluation stopped; training goes on without it");
+                    evaluator = None;
+                } else if last_eval.elapsed().as_secs_f64() >= eval_every {
+                    last_eval = Instant::now();
+                    if ev.is_busy() {
+                        tracing::debug!("skipped a periodic evaluation: the previous one still runs");
+                        if let Some(prom) = &prometheus {
+                            prom.count_eval_skipped();
+                        }
+                    } else {
+                        let c = learner.counters();
+                        let job = EvalJob {
+                            weights: learner.weights().context("encoding the weights")?,
+                            update: c.updates,
+                            frames: c.frames,
+                            wall_secs: start.elapsed().as_secs_f64(),
+                        };
+                        ev.try_submit(job);
                     }
                 }
             }
@@ -233,12 +389,15 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
                 jsonl.write(&s).context("metrics.jsonl")?;
                 csv.write(&s).context("metrics.csv")?;
                 events.write_snapshot(&s, unix_time()).context("TensorBoard events")?;
+                if let Some(p) = &prometheus {
+                    p.set_snapshot(&s);
+                }
                 let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
                 bar.set_message(format!(
-                    "v{} updates {} frames {} | {:.0} frames/s {:.1} upd/s | lag {} | return {} success {} | loss {} entropy {} | queue {} actors {} | stale {} refused {} undecodable {}",
+                    "v{} updates {} frames {} | {:.0} frames/s {:.1} upd/s | lag {} | return {} success {} | loss {} entropy {} | queue {} actors {} | stale {} refused {} (undecodable {}) | eval spl {}",
                     s.version, s.updates, s.frames, s.frames_per_sec, s.updates_per_sec, f(s.lag_mean),
                     f(s.episode_return), f(s.success_rate), f(s.loss_total), f(s.entropy), s.queue_depth,
-                    s.connected_actors, s.dropped_stale, s.refused_invalid, undecodable
+                    s.connected_actors, s.dropped_stale, s.refused_invalid, s.undecodable, f(last_spl)
                 ));
                 bar.tick();
             }
@@ -260,8 +419,199 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
         serde_json::json!({
             "updates": c.updates, "frames": c.frames, "episodes": c.episodes, "version": learner.version(),
             "dropped_stale": c.dropped_stale, "refused_invalid": c.refused_invalid, "duplicates": c.duplicates,
-            "undecodable": undecodable, "seconds": start.elapsed().as_secs_f64(), "checkpoint": p.display().to_string(),
+            "undecodable": c.undecodable, "seconds": start.elapsed().as_secs_f64(), "checkpoint": p.display().to_string(),
+            "vtrace": learner.config().vtrace.is_some(),
         })
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
+
+    use clap::Parser;
+    use cogmap_learner::EvalPoint;
+    use cogmap_learner::prometheus::parse;
+    use cogmap_link::ChunkSink;
+    use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig};
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli<A: clap::Args> {
+        #[command(flatten)]
+        args: A,
+    }
+
+    fn learner_args(extra: &[&str]) -> LearnerArgs {
+        Cli::<LearnerArgs>::try_parse_from(std::iter::once("learner").chain(extra.iter().copied())).unwrap().args
+    }
+
+    fn scrape(addr: &str) -> Option<Vec<(String, f64)>> {
+        let mut s = TcpStream::connect(addr).ok()?;
+        write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").ok()?;
+        let mut text = String::new();
+        s.read_to_string(&mut text).ok()?;
+        Some(parse(text.split_once("\r\n\r\n")?.1))
+    }
+
+    fn lines(path: &std::path::Path) -> Vec<serde_json::Value> {
+        std::fs::read_to_string(path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+    }
+
+    #[test]
+    fn flags_parse_and_are_checked() {
+        let preset = Preset::by_name("tiny").unwrap();
+        let a = learner_args(&["--ipc", "x", "--out", "o", "--preset", "tiny"]);
+        assert_eq!((a.vtrace_config(), a.metrics_addr.as_deref()), (None, None));
+        assert_eq!(a.eval_every(&preset), preset.seconds as f64 / 10.0, "a tenth of the preset's time by default");
+        let a =
+            learner_args(&["--ipc", "x", "--out", "o", "--vtrace", "--vtrace-c-bar", "0.5", "--eval-every-secs", "0"]);
+        assert_eq!(a.vtrace_config(), Some(VtraceConfig { rho_bar: 1.0, c_bar: 0.5 }));
+        assert_eq!(a.eval_every(&preset), 0.0);
+        assert!(
+            Cli::<LearnerArgs>::try_parse_from(["learner", "--ipc", "x", "--out", "o", "--vtrace-rho-bar", "2"])
+                .is_err(),
+            "the truncation levels need --vtrace"
+        );
+        let bad = learner_args(&["--ipc", "x", "--out", "o", "--eval-every-secs=-1"]);
+        assert!(bad.validate(&preset).is_err());
+        let bad = learner_args(&["--ipc", "x", "--out", "o", "--eval-houses", "0"]);
+        assert!(bad.validate(&preset).is_err());
+    }
+
+    #[test]
+    fn undecodable_bytes_from_the_transport_are_refused_as_invalid() {
+        let mut learner = Learner::new(Preset::by_name("tiny").unwrap().learner).unwrap();
+        let chunk = |seq, payload: Vec<u8>| cogmap_link::Chunk {
+            header: cogmap_link::ChunkHeader {
+                actor_id: 4,
+                incarnation: 1,
+                seq,
+                weight_version: 0,
+                byte_len: payload.len() as u64,
+            },
+            payload: payload.into(),
+        };
+        let out = apply_received(&mut learner, &[chunk(0, b"not a chunk".to_vec()), chunk(1, Vec::new())]).unwrap();
+        assert_eq!((out.undecodable, out.refused.len(), out.accepted), (2, 2, 0));
+        assert_eq!((out.refused[0].0.actor_id, out.refused[1].0.sequence), (4, 1));
+        let c = learner.counters();
+        assert_eq!((c.refused_invalid, c.undecodable, c.updates), (2, 2, 0));
+    }
+
+    /// The learner with every option of issue 4 on, over iceoryx2, fed by an actor and by a sender
+    /// of garbage: the Prometheus endpoint reports its figures, the periodic evaluation writes
+    /// `eval.jsonl` and the metrics, the garbage is counted as invalid and V-trace is in the
+    /// checkpoint. Waits for events, not for times (the deadline only bounds a hang).
+    #[test]
+    fn learner_with_prometheus_periodic_eval_and_vtrace() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run");
+        let name = format!("cogmap-learner-ops-{}", std::process::id());
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let addr = format!("127.0.0.1:{port}");
+        let out_s = out.display().to_string();
+        let args = learner_args(&[
+            "--ipc",
+            &name,
+            "--out",
+            &out_s,
+            "--preset",
+            "tiny",
+            "--metrics-secs",
+            "0.2",
+            "--metrics-addr",
+            &addr,
+            "--eval-every-secs",
+            "0.5",
+            "--eval-houses",
+            "1",
+            "--eval-episodes",
+            "2",
+            "--vtrace",
+            "--vtrace-c-bar",
+            "0.5",
+            "--seconds",
+            "600",
+        ]);
+        let stop = Arc::new(AtomicBool::new(false));
+        let learner = {
+            let stop = stop.clone();
+            std::thread::spawn(move || run_learner_until(args, &stop))
+        };
+        let actor = {
+            let a = Cli::<crate::actor::ActorArgs>::try_parse_from([
+                "actor",
+                "--ipc",
+                &name,
+                "--id",
+                "0",
+                "--preset",
+                "tiny",
+                "--envs",
+                "2",
+                "--max-rounds",
+                "40",
+            ])
+            .unwrap()
+            .args;
+            std::thread::spawn(move || crate::actor::run_actor(a))
+        };
+        let deadline = Instant::now() + Duration::from_secs(300);
+        let cfg = IpcSinkConfig { actor_id: 99, incarnation: 1, ..IpcSinkConfig::default() };
+        let mut garbage = IpcChunkSink::new(&name, cfg).unwrap();
+        while garbage.send(0, b"these bytes are no chunk").is_err() {
+            assert!(Instant::now() < deadline, "the learner never took a chunk");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        garbage.flush().unwrap();
+
+        let value = |s: &[(String, f64)], k: &str| s.iter().find(|(n, _)| n == k).map(|x| x.1);
+        let scraped = loop {
+            assert!(Instant::now() < deadline, "no evaluation or updates: {:?}", scrape(&addr));
+            std::thread::sleep(Duration::from_millis(50));
+            let Some(s) = scrape(&addr) else { continue };
+            let evaluated_in_metrics = lines(&out.join("metrics.jsonl")).iter().any(|v| v["eval_spl"].is_f64());
+            if value(&s, "cogmap_learner_updates_total").unwrap_or(0.0) >= 3.0
+                && value(&s, r#"cogmap_learner_chunks_rejected_total{reason="undecodable"}"#).unwrap_or(0.0) >= 1.0
+                && value(&s, "cogmap_learner_eval_spl").is_some()
+                && evaluated_in_metrics
+            {
+                break s;
+            }
+        };
+        // The actor's chunks are all valid: every invalid one is the garbage (sent once, or again
+        // if a send failed after delivery).
+        assert_eq!(
+            value(&scraped, r#"cogmap_learner_chunks_rejected_total{reason="invalid"}"#),
+            value(&scraped, r#"cogmap_learner_chunks_rejected_total{reason="undecodable"}"#)
+        );
+        assert!(value(&scraped, "cogmap_learner_weight_version").unwrap() >= 3.0);
+        assert!(value(&scraped, "cogmap_learner_frames_total").unwrap() > 0.0);
+        assert!(value(&scraped, "cogmap_learner_evals_total").unwrap() >= 1.0);
+        for k in 1..=5 {
+            let v = value(&scraped, &format!("cogmap_learner_eval_success_within_ms{{multiple=\"{k}\"}}")).unwrap();
+            assert!((0.0..=1.0).contains(&v));
+        }
+        actor.join().unwrap().unwrap();
+        stop.store(true, Ordering::Release);
+        learner.join().unwrap().unwrap();
+
+        let evals: Vec<EvalPoint> =
+            lines(&out.join("eval.jsonl")).into_iter().map(|v| serde_json::from_value(v).unwrap()).collect();
+        assert!(!evals.is_empty());
+        assert!(evals.iter().all(|e| e.houses == 1 && e.episodes == 2 && e.spl <= 1.0), "{evals:?}");
+        assert!(evals.windows(2).all(|w| w[0].update <= w[1].update && w[0].wall_secs < w[1].wall_secs));
+        let resumed = CheckpointDir::new(out.join("checkpoints"), 3).unwrap().resume().unwrap();
+        let l = resumed.learner.unwrap();
+        let c = l.counters();
+        assert!(c.undecodable >= 1 && c.refused_invalid == c.undecodable, "{c:?}");
+        assert_eq!(l.config().vtrace, Some(VtraceConfig { rho_bar: 1.0, c_bar: 0.5 }));
+        assert!(TcpStream::connect(&addr).is_err(), "the endpoint stopped with the learner");
+    }
 }

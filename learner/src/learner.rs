@@ -147,8 +147,10 @@ pub struct Counters {
     pub episodes: u64,
     /// Chunks dropped because their lag exceeded the maximum.
     pub dropped_stale: u64,
-    /// Chunks refused as invalid (never applied).
+    /// Chunks refused as invalid (never applied), the undecodable ones included.
     pub refused_invalid: u64,
+    /// Of the refused chunks, those whose bytes did not decode.
+    pub undecodable: u64,
     /// Chunks dropped as already seen.
     pub duplicates: u64,
     /// Updates skipped because their loss or gradient norm was not finite.
@@ -166,6 +168,7 @@ impl Counters {
             ("episodes".into(), self.episodes),
             ("dropped_stale".into(), self.dropped_stale),
             ("refused_invalid".into(), self.refused_invalid),
+            ("undecodable".into(), self.undecodable),
             ("duplicates".into(), self.duplicates),
             ("skipped_non_finite".into(), self.skipped_non_finite),
             ("version_jumps".into(), self.version_jumps),
@@ -181,6 +184,7 @@ impl Counters {
             episodes: g("episodes"),
             dropped_stale: g("dropped_stale"),
             refused_invalid: g("refused_invalid"),
+            undecodable: g("undecodable"),
             duplicates: g("duplicates"),
             skipped_non_finite: g("skipped_non_finite"),
             version_jumps: g("version_jumps"),
@@ -191,6 +195,9 @@ impl Counters {
 /// Why one chunk was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Refusal {
+    /// The chunk's bytes did not decode.
+    #[error("undecodable chunk: {0}")]
+    Undecodable(ChunkError),
     /// The chunk failed validation.
     #[error(transparent)]
     Invalid(#[from] ChunkError),
@@ -253,8 +260,10 @@ pub struct ApplyOutcome {
     pub dropped_stale: usize,
     /// Chunks dropped as duplicates.
     pub duplicates: usize,
-    /// Chunks refused, with why.
+    /// Chunks refused, with why (the undecodable ones with the header their transport gave).
     pub refused: Vec<(ChunkHeader, Refusal)>,
+    /// Of the refused chunks, those whose bytes did not decode.
+    pub undecodable: usize,
     /// The updates made (one per distinct chunk length; usually one).
     pub updates: Vec<UpdateOutcome>,
     /// Updates skipped because the loss or gradient norm was not finite.
@@ -425,6 +434,43 @@ impl Learner {
         let bytes =
             checkpoint::encode(Policy::KIND, &self.model.config_json()?, self.model.varmap(), &SaveOptions::default())?;
         Ok(WeightsSnapshot { version: self.version, bytes })
+    }
+
+    /// Switches V-trace correction on (`Some`) or off for the following updates; the rest of the
+    /// configuration (shapes, optimizer) cannot change without a new learner.
+    pub fn set_vtrace(&mut self, vtrace: Option<VtraceConfig>) -> Result<(), LearnerError> {
+        let cfg = LearnerConfig { vtrace, ..self.cfg.clone() };
+        cfg.validate()?;
+        self.cfg = cfg;
+        Ok(())
+    }
+
+    /// Decodes each chunk's bytes and applies the ones that decode as [`Learner::apply`] does.
+    /// Bytes that do not decode are refused and counted as invalid (and as undecodable), like a
+    /// chunk that fails validation; `header` is what the transport says about the chunk, used
+    /// only to report such a refusal.
+    pub fn apply_encoded<'a>(
+        &mut self,
+        encoded: impl IntoIterator<Item = (ChunkHeader, &'a [u8])>,
+    ) -> Result<ApplyOutcome, LearnerError> {
+        let mut chunks = Vec::new();
+        let mut refused = Vec::new();
+        for (h, bytes) in encoded {
+            match Chunk::decode(bytes) {
+                Ok(c) => chunks.push(c),
+                Err(e) => {
+                    tracing::warn!(actor = h.actor_id, sequence = h.sequence, "refused an undecodable chunk: {e}");
+                    self.counters.refused_invalid += 1;
+                    self.counters.undecodable += 1;
+                    refused.push((h, Refusal::Undecodable(e)));
+                }
+            }
+        }
+        let mut out = self.apply(chunks)?;
+        out.undecodable = refused.len();
+        refused.append(&mut out.refused);
+        out.refused = refused;
+        Ok(out)
     }
 
     /// Validates, deduplicates and lag-filters `chunks`, then applies one gradient update per
@@ -692,6 +738,52 @@ pub(crate) mod tests {
         // The same sequence numbers, now valid, are applied: refusals are not remembered as seen.
         let out = l.apply(vec![chunk(&l, 0, 1)]).unwrap();
         assert_eq!(out.accepted, 1);
+    }
+
+    #[test]
+    fn undecodable_chunks_are_refused_as_invalid_and_counted() {
+        let mut l = Learner::new(tiny_config()).unwrap();
+        let w0 = weight_bits(l.model());
+        let good = chunk(&l, 0, 1);
+        let bytes = good.encode().unwrap();
+        let mut flipped = bytes.clone();
+        let mid = flipped.len() / 2;
+        flipped[mid] ^= 0x55;
+        let garbage = vec![0xAB; 64];
+        let h = |seq| ChunkHeader { actor_id: 9, sequence: seq, ..ChunkHeader::default() };
+        let inputs: [(ChunkHeader, &[u8]); 4] =
+            [(h(10), &garbage), (h(11), &flipped), (h(12), &bytes[..bytes.len() - 3]), (h(13), &[])];
+        let out = l.apply_encoded(inputs).unwrap();
+        assert_eq!((out.undecodable, out.refused.len(), out.accepted), (4, 4, 0));
+        assert!(out.refused.iter().all(|(_, r)| matches!(r, Refusal::Undecodable(_))));
+        assert_eq!(out.refused[1].0.sequence, 11, "refusals carry the transport's header");
+        let k = l.counters();
+        assert_eq!((k.refused_invalid, k.undecodable, k.updates), (4, 4, 0));
+        assert_eq!(weight_bits(l.model()), w0, "nothing applied");
+        // Mixed with a good chunk and an invalid (NaN) one: only the good one is applied.
+        let mut nan = chunk(&l, 1, 2);
+        nan.rewards[0] = f32::NAN;
+        let nan_bytes = nan.encode().unwrap();
+        let out = l.apply_encoded([(h(20), &garbage[..]), (h(21), &bytes), (h(22), &nan_bytes)]).unwrap();
+        assert_eq!((out.undecodable, out.refused.len(), out.accepted), (1, 2, 1));
+        assert!(matches!(out.refused[1].1, Refusal::Invalid(ChunkError::NonFinite { .. })));
+        let k = l.counters();
+        assert_eq!((k.refused_invalid, k.undecodable, k.updates), (6, 5, 1));
+        let back = Counters::from_map(&k.to_map());
+        assert_eq!(back, k, "the counters round-trip through a checkpoint's map");
+    }
+
+    #[test]
+    fn vtrace_can_be_switched_on_a_running_learner() {
+        let mut l = Learner::new(tiny_config()).unwrap();
+        l.set_vtrace(Some(VtraceConfig { rho_bar: 1.0, c_bar: 0.5 })).unwrap();
+        assert_eq!(l.config().vtrace, Some(VtraceConfig { rho_bar: 1.0, c_bar: 0.5 }));
+        assert!(l.set_vtrace(Some(VtraceConfig { rho_bar: -1.0, c_bar: 1.0 })).is_err());
+        assert_eq!(l.config().vtrace.map(|v| v.c_bar), Some(0.5), "a refused setting changes nothing");
+        let out = l.apply(vec![chunk(&l, 0, 1)]).unwrap();
+        assert_eq!(out.accepted, 1);
+        l.set_vtrace(None).unwrap();
+        assert_eq!(l.config().vtrace, None);
     }
 
     #[test]

@@ -1,20 +1,25 @@
 //! cogmap's A3C learner as a transport-free library: trajectory chunks and their binary encoding,
 //! V-trace, the learner that validates, deduplicates and applies chunks with RMSProp, resumable
-//! checkpoints, metrics (JSONL/CSV, TensorBoard) and greedy-policy evaluation. The gRPC and
+//! checkpoints, metrics (JSONL/CSV, TensorBoard, a Prometheus endpoint) and greedy-policy
+//! evaluation (also periodically, in the background, while training). The gRPC and
 //! iceoryx2 adapters live in other crates and call this one.
 
 pub mod checkpoint;
 pub mod chunk;
 pub mod eval;
+pub mod evaluator;
 mod hash;
 pub mod learner;
 pub mod metrics;
 pub mod obs;
+pub mod prometheus;
 pub mod vtrace;
 
 pub use checkpoint::{CheckpointDir, Resumed};
 pub use chunk::{Chunk, ChunkBatch, ChunkBuilder, ChunkError, ChunkHeader, EpisodeSummary, Plane};
 pub use eval::{EvalConfig, EvalPolicy, EvalReport, evaluate};
+pub use evaluator::{EvalJob, EvalPoint, Evaluator, EvaluatorConfig};
 pub use learner::{ApplyOutcome, Counters, Learner, LearnerConfig, LearnerError, PolicyReplica, WeightsSnapshot};
 pub use metrics::{CsvWriter, EventWriter, JsonlWriter, Metrics, MetricsSnapshot};
+pub use prometheus::PrometheusServer;
 pub use vtrace::{VtraceConfig, vtrace};

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::evaluator::EvalPoint;
 use crate::hash::masked_crc32c;
 use crate::learner::{ApplyOutcome, Counters};
 
@@ -70,6 +71,7 @@ struct Window {
     grad_norm: f64,
     lr: f64,
     mean_rho: f64,
+    eval: Option<EvalPoint>,
 }
 
 /// Accumulates the learner's outcomes between snapshots.
@@ -135,6 +137,24 @@ pub struct MetricsSnapshot {
     pub refused_invalid: u64,
     /// Total duplicate chunks dropped.
     pub duplicates: u64,
+    /// Total chunks refused because their bytes did not decode (included in `refused_invalid`).
+    #[serde(default)]
+    pub undecodable: u64,
+    /// Learner update of the weights of the periodic evaluation that finished in this window.
+    #[serde(default)]
+    pub eval_update: Option<u64>,
+    /// That evaluation's success rates within 1 to 5 times the minimal steps.
+    #[serde(default)]
+    pub eval_success_within_ms: Option<[f64; 5]>,
+    /// That evaluation's SPL.
+    #[serde(default)]
+    pub eval_spl: Option<f64>,
+    /// That evaluation's mean episode length.
+    #[serde(default)]
+    pub eval_average_length: Option<f64>,
+    /// That evaluation's episodes.
+    #[serde(default)]
+    pub eval_episodes: Option<u64>,
 }
 
 impl MetricsSnapshot {
@@ -167,6 +187,16 @@ impl MetricsSnapshot {
             ("dropped_stale", n(self.dropped_stale)),
             ("refused_invalid", n(self.refused_invalid)),
             ("duplicates", n(self.duplicates)),
+            ("undecodable", n(self.undecodable)),
+            ("eval_update", self.eval_update.map(|x| x as f64)),
+            ("eval_success_within_ms_1", self.eval_success_within_ms.map(|x| x[0])),
+            ("eval_success_within_ms_2", self.eval_success_within_ms.map(|x| x[1])),
+            ("eval_success_within_ms_3", self.eval_success_within_ms.map(|x| x[2])),
+            ("eval_success_within_ms_4", self.eval_success_within_ms.map(|x| x[3])),
+            ("eval_success_within_ms_5", self.eval_success_within_ms.map(|x| x[4])),
+            ("eval_spl", self.eval_spl),
+            ("eval_average_length", self.eval_average_length),
+            ("eval_episodes", self.eval_episodes.map(|x| x as f64)),
         ]
     }
 }
@@ -202,6 +232,11 @@ impl Metrics {
             w.length_sum += f64::from(e.length);
             w.successes += u64::from(e.success);
         }
+    }
+
+    /// Adds a periodic evaluation that finished (the window's snapshot carries the latest one).
+    pub fn record_eval(&mut self, point: &EvalPoint) {
+        self.window.eval = Some(point.clone());
     }
 
     /// Sets the learner queue's current depth.
@@ -247,6 +282,12 @@ impl Metrics {
             dropped_stale: counters.dropped_stale,
             refused_invalid: counters.refused_invalid,
             duplicates: counters.duplicates,
+            undecodable: counters.undecodable,
+            eval_update: w.eval.as_ref().map(|e| e.update),
+            eval_success_within_ms: w.eval.as_ref().map(|e| e.success_within_ms),
+            eval_spl: w.eval.as_ref().map(|e| e.spl),
+            eval_average_length: w.eval.as_ref().map(|e| e.average_length),
+            eval_episodes: w.eval.as_ref().map(|e| e.episodes as u64),
         }
     }
 }
@@ -259,7 +300,8 @@ fn open_append(path: &Path) -> Result<File, MetricsError> {
     OpenOptions::new().create(true).append(true).open(path).map_err(io_err(path))
 }
 
-/// Appends one JSON object per snapshot to a file, flushed after each.
+/// Appends one JSON object per line to a file (metrics snapshots, evaluation points), flushed
+/// after each.
 #[derive(Debug)]
 pub struct JsonlWriter {
     path: PathBuf,
@@ -275,8 +317,8 @@ impl JsonlWriter {
     }
 
     /// Writes one line.
-    pub fn write(&mut self, snapshot: &MetricsSnapshot) -> Result<(), MetricsError> {
-        let mut line = serde_json::to_vec(snapshot)?;
+    pub fn write<T: Serialize + ?Sized>(&mut self, value: &T) -> Result<(), MetricsError> {
+        let mut line = serde_json::to_vec(value)?;
         line.push(b'\n');
         self.file.write_all(&line).map_err(io_err(&self.path))?;
         self.file.flush().map_err(io_err(&self.path))

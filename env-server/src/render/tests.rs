@@ -386,3 +386,74 @@ fn semantics_and_counts_agree_with_full_frames_in_generated_houses() {
     }
     assert!(seen > 20);
 }
+
+/// FNV-1a over bytes.
+fn fnv(h: &mut u64, bytes: &[u8]) {
+    for &b in bytes {
+        *h = (*h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+    }
+}
+
+/// A hash of the frames, semantic images and class counts of many poses (grid states as the
+/// benchmark renders them, off-grid ones at any yaw) with several cameras, in every backend.
+fn output_hash(simd: Simd) -> u64 {
+    use crate::episode::World;
+    use crate::procgen::{Split, generate_split};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    let cams = [
+        Camera::default(),
+        Camera { width: 41, height: 23, hfov_deg: 75.0, eye_height: 1.1 },
+        Camera { width: 24, height: 67, hfov_deg: 120.0, eye_height: 0.3 },
+        Camera { width: 130, height: 9, hfov_deg: 160.0, eye_height: 2.2 },
+    ];
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for index in 0..3 {
+        let world = World::new(generate_split(Split::Train, index).unwrap()).unwrap();
+        let free: Vec<State> = world.nav().free_states().collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(17 + index);
+        for (ci, cam) in cams.into_iter().enumerate() {
+            let r = Renderer::new(world.scene().clone(), cam).with_simd(simd);
+            let mut f = Frame::new(1, 1);
+            let mut sem = vec![0; cam.width * cam.height];
+            let n = if ci == 0 { 160 } else { 24 };
+            for k in 0..n {
+                let mut pose = Pose::from(free[rng.random_range(0..free.len())]);
+                if k % 3 == 1 {
+                    pose.yaw = rng.random_range(0.0..std::f32::consts::TAU);
+                    pose.x += rng.random_range(-0.3..0.3);
+                    pose.y += rng.random_range(-0.3..0.3);
+                } else if k % 9 == 2 {
+                    // outside the house, looking in
+                    pose.x = -1.5;
+                    pose.yaw = rng.random_range(-1.2..1.2);
+                }
+                r.render(pose, &mut f);
+                fnv(&mut h, &f.rgb);
+                fnv(&mut h, &f.semantic);
+                for d in &f.depth {
+                    fnv(&mut h, &d.to_bits().to_le_bytes());
+                }
+                r.render_semantic(pose, &mut sem);
+                fnv(&mut h, &sem);
+                for class in [CLASS_WALL, CLASS_DOOR, Category::Bed.class_id()] {
+                    fnv(&mut h, &r.count_class(pose, class).to_le_bytes());
+                }
+            }
+        }
+    }
+    h
+}
+
+/// The hash of the renderer's output before the speed work of issue 2: every optimisation must
+/// keep the bytes.
+const OUTPUT_HASH: u64 = 0x17da_e502_416c_9e4b;
+
+#[test]
+fn every_backend_renders_the_recorded_bytes() {
+    for simd in backends() {
+        let h = output_hash(simd);
+        eprintln!("{simd:?}: {h:#018x}");
+        assert_eq!(h, OUTPUT_HASH, "{simd:?}");
+    }
+}

@@ -1,0 +1,75 @@
+//! A fixed rendering workload for profilers (callgrind, perf): the frames of `cogmap bench env`
+//! (64x64 RGB + depth + semantics of grid-state views in training houses 0..4, one thread).
+//!
+//! `cargo run --release -p cogmap-env --example render_profile -- [frames] [simd] [check]`
+//! renders `frames` (default 2000) views with the fastest kernels (`best`), or `scalar`, `sse2` or `avx2`;
+//! with `check` it then renders the 4096 poses once more and prints a hash of every byte, so that
+//! builds can be compared.
+
+use std::sync::Arc;
+
+use cogmap_env::episode::World;
+use cogmap_env::procgen::{Split, generate_split};
+use cogmap_env::render::{Camera, Frame, Pose, Renderer, Simd};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn main() -> Result<(), String> {
+    let mut args = std::env::args().skip(1);
+    let frames: usize = match args.next() {
+        Some(a) => a.parse().map_err(|e| format!("frames {a:?} is not a count: {e}"))?,
+        None => 2000,
+    };
+    let simd = match args.next().as_deref() {
+        None | Some("best") => Simd::detect(),
+        Some("scalar") => Simd::Scalar,
+        Some("sse2") => Simd::Sse2,
+        Some("avx2") => Simd::Avx2,
+        Some(other) => return Err(format!("unknown kernels {other:?} (scalar, sse2, avx2)")),
+    };
+    let check = args.next().as_deref() == Some("check");
+    let camera = Camera::default();
+    let mut worlds = Vec::new();
+    for i in 0..4 {
+        let house = generate_split(Split::Train, i).map_err(|e| format!("generating house {i}: {e}"))?;
+        worlds.push(Arc::new(World::new(house).map_err(|e| format!("preparing house {i}: {e}"))?));
+    }
+    // the poses of `cogmap bench env`
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let renderers: Vec<Renderer> =
+        worlds.iter().map(|w| Renderer::new(w.scene().clone(), camera).with_simd(simd)).collect();
+    let free: Vec<Vec<_>> = worlds.iter().map(|w| w.nav().free_states().collect()).collect();
+    let poses: Vec<(usize, Pose)> = (0..4096)
+        .map(|_| {
+            let h = rng.random_range(0..worlds.len());
+            let s = free[h][rng.random_range(0..free[h].len())];
+            (h, Pose::from(s))
+        })
+        .collect();
+    let mut frame = Frame::new(camera.width, camera.height);
+    let t = std::time::Instant::now();
+    for k in 0..frames {
+        let (h, pose) = poses[k % poses.len()];
+        renderers[h].render(pose, &mut frame);
+    }
+    let secs = t.elapsed().as_secs_f64();
+    println!("{frames} frames ({:?}) in {secs:.3} s: {:.0} frames/s", renderers[0].simd(), frames as f64 / secs);
+    if check {
+        let mut sum = 0xcbf2_9ce4_8422_2325u64;
+        let mut mix = |bytes: &[u8]| {
+            for &b in bytes {
+                sum = (sum ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+            }
+        };
+        for &(h, pose) in &poses {
+            renderers[h].render(pose, &mut frame);
+            mix(&frame.rgb);
+            mix(&frame.semantic);
+            for d in &frame.depth {
+                mix(&d.to_bits().to_le_bytes());
+            }
+        }
+        println!("hash of {} frames: {sum:#018x}", poses.len());
+    }
+    Ok(())
+}

@@ -11,7 +11,7 @@ use cogmap_env::episode::EpisodeConfig;
 use cogmap_env::procgen::Split;
 use cogmap_env::service::client::{EnvClient, GrpcEnvClient};
 use cogmap_env::service::grpc::{ServerConfig, parse_split, serve_grpc};
-use cogmap_env::service::ipc::IpcEnvClient;
+use cogmap_env::service::ipc::{IpcEnvClient, IpcServerConfig};
 use cogmap_env::service::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -40,9 +40,15 @@ pub struct EnvServerArgs {
     /// Largest request message accepted, in bytes (bigger ones are refused with a status).
     #[arg(long, default_value_t = 4 << 20)]
     pub max_request_bytes: usize,
+    /// Most iceoryx2 clients connected at once (with --ipc; each actor is one client).
+    #[arg(long, default_value_t = 16)]
+    pub max_ipc_clients: usize,
+    /// Also stop when standard input closes (how `cogmap train` stops its env-server).
+    #[arg(long)]
+    pub exit_on_stdin_eof: bool,
 }
 
-/// Runs the env-server until Ctrl-C.
+/// Runs the env-server until Ctrl-C (or, with `--exit-on-stdin-eof`, until its stdin closes).
 pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
     if args.threads > 0
         && let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build_global()
@@ -68,9 +74,11 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
     let ipc_thread = match &args.ipc {
         Some(name) => {
             let (name, pool, stop) = (name.clone(), pool.clone(), ipc_stop.clone());
-            tracing::info!(service = %name, "env-server serving iceoryx2 shared memory");
+            let ipc_config = IpcServerConfig { max_clients: args.max_ipc_clients, ..IpcServerConfig::default() };
+            let max_clients = ipc_config.max_clients;
+            tracing::info!(service = %name, max_clients, "env-server serving iceoryx2 shared memory");
             let thread = std::thread::Builder::new().name("ipc-server".into()).spawn(move || {
-                let result = cogmap_env::service::ipc::serve_ipc(&name, pool, stop);
+                let result = cogmap_env::service::ipc::serve_ipc_with(&name, pool, stop, &ipc_config);
                 let _ = ipc_ended_tx.send(match &result {
                     Ok(()) => "stopped".to_string(),
                     Err(e) => e.to_string(),
@@ -83,8 +91,18 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
     };
     // -------------------------------------------------------------------------------------------
 
+    let stdin_closed = if args.exit_on_stdin_eof { Some(watch_stdin_eof()?) } else { None };
     tracing::info!(%addr, max_envs = args.max_envs, threads = rayon::current_num_threads(), "env-server listening (gRPC)");
     let shutdown = async {
+        let stdin_closed = async {
+            match stdin_closed {
+                Some(rx) => {
+                    let _ = rx.await;
+                    tracing::info!("standard input closed: shutting down");
+                }
+                None => std::future::pending::<()>().await,
+            }
+        };
         let ipc_ended = async {
             match ipc_ended_rx.await {
                 Ok(why) => tracing::error!("the iceoryx2 server ended ({why}); shutting down"),
@@ -100,6 +118,7 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
                 }
             },
             () = ipc_ended => {}
+            () = stdin_closed => {}
         }
     };
     let served = serve_grpc(listener, pool, config, shutdown).await.context("the gRPC server failed");
@@ -114,6 +133,23 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
     served?;
     tracing::info!("env-server stopped");
     Ok(())
+}
+
+/// Completes once standard input reaches its end or fails (read on a thread of its own, since
+/// tokio's stdin would keep the runtime from shutting down while a read is pending).
+fn watch_stdin_eof() -> anyhow::Result<tokio::sync::oneshot::Receiver<()>> {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new()
+        .name("stdin-eof".into())
+        .spawn(move || {
+            use std::io::Read;
+            let mut buf = [0u8; 256];
+            let mut stdin = std::io::stdin();
+            while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
+            let _ = tx.send(());
+        })
+        .context("starting the stdin watcher")?;
+    Ok(rx)
 }
 
 /// Arguments of `cogmap env-client`.

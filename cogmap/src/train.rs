@@ -1,7 +1,9 @@
-//! `cogmap train`: the local all-in-one run. Starts the learner and N actors as separate processes
-//! of this executable (connected through iceoryx2, or gRPC with `--transport grpc`), waits for the
-//! learner's time budget, stops the actors, evaluates the trained and the random policy on new
-//! (test-split) houses and writes `DIR/summary.json` and a learning-curve PNG.
+//! `cogmap train`: the local all-in-one run. Starts an env-server, the learner and N actors as
+//! separate processes of this executable (connected through iceoryx2, or gRPC for everything with
+//! `--transport grpc`; with `--local-envs` the actors step in-process environments and no
+//! env-server runs), waits for the learner's time budget, stops the actors and the env-server,
+//! evaluates the trained and the random policy on new (test-split) houses and writes
+//! `DIR/summary.json` and a learning-curve PNG.
 //!
 //! Also home of the training presets, which `cogmap learner` and `cogmap actor` share so that both
 //! sides agree on the policy's shape and the initial weights.
@@ -13,10 +15,12 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
 use cogmap_env::episode::EpisodeConfig;
 use cogmap_env::procgen::Split;
+use cogmap_env::service::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
+use cogmap_env::service::ipc::{IpcClientOptions, IpcEnvClient};
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, load_houses};
 use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
@@ -140,9 +144,16 @@ pub struct TrainArgs {
     /// Training seconds (default: the preset's).
     #[arg(long)]
     seconds: Option<u64>,
+    /// Stop training once the learner has done this many updates, even before the time budget.
+    #[arg(long)]
+    max_updates: Option<u64>,
     /// Seed of the actors' sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Let the actors step in-process environments instead of starting an env-server (the
+    /// behaviour before env-servers; one process fewer to look at when debugging).
+    #[arg(long)]
+    local_envs: bool,
 }
 
 /// One evaluated policy in `summary.json`.
@@ -173,6 +184,8 @@ impl From<&EvalReport> for PolicySummary {
 struct Summary {
     preset: String,
     transport: String,
+    /// Where the actors' environments ran: "env-server" or "local".
+    envs: String,
     actors: usize,
     train_houses: u64,
     test_houses: u64,
@@ -194,9 +207,136 @@ fn spawn(exe: &Path, args: &[String], stdin: Stdio) -> Result<Child> {
         .with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
 }
 
-fn free_port() -> Result<u16> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
-    Ok(l.local_addr().context("finding a free port")?.port())
+/// Two distinct free loopback ports (both listeners are held until both are known).
+fn free_ports() -> Result<[u16; 2]> {
+    let bind = || std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port");
+    let (a, b) = (bind()?, bind()?);
+    let port = |l: &std::net::TcpListener| l.local_addr().context("finding a free port").map(|a| a.port());
+    Ok([port(&a)?, port(&b)?])
+}
+
+/// Longest wait for the env-server to answer after it started (a loaded machine, a debug build).
+const ENV_SERVER_READY: Duration = Duration::from_secs(90);
+
+/// Grace period of a child between its stdin closing and being killed.
+const STOP_GRACE: Duration = Duration::from_secs(20);
+
+/// Starts `cogmap env-server` (gRPC on `port`, iceoryx2 as `ipc_name`), sized for `envs`
+/// environments and `actors` clients, and waits until it answers over `transport`. Returns the
+/// child and the flags that point an actor at it.
+fn start_env_server(
+    exe: &Path,
+    transport: Transport,
+    ipc_name: &str,
+    port: u16,
+    envs: usize,
+    actors: usize,
+) -> Result<(Child, Vec<String>)> {
+    let addr = format!("127.0.0.1:{port}");
+    // Headroom: a reconnecting actor's old environments may outlive its session for a moment.
+    let max_envs = (2 * envs).max(256);
+    let args: Vec<String> = vec![
+        "env-server".into(),
+        "--grpc".into(),
+        addr.clone(),
+        "--ipc".into(),
+        ipc_name.into(),
+        "--max-envs".into(),
+        max_envs.to_string(),
+        "--max-ipc-clients".into(),
+        (2 * actors + 2).max(16).to_string(),
+        "--exit-on-stdin-eof".into(),
+    ];
+    let mut child = spawn(exe, &args, Stdio::piped())?;
+    let actor_flags = match transport {
+        Transport::Ipc => vec!["--env-ipc".to_string(), ipc_name.to_string()],
+        Transport::Grpc => vec!["--env-grpc".to_string(), addr.clone()],
+    };
+    let ready = wait_env_server(&mut child, transport, ipc_name, &addr).and_then(|info| {
+        if (info.max_envs as usize) < envs {
+            bail!("the env-server holds at most {} environments; the actors need {envs}", info.max_envs);
+        }
+        Ok(info)
+    });
+    match ready {
+        Ok(info) => {
+            let (pid, max_envs, threads) = (child.id(), info.max_envs, info.threads);
+            tracing::info!(pid, grpc = %addr, ipc = ipc_name, max_envs, threads, "the env-server is ready");
+            Ok((child, actor_flags))
+        }
+        Err(e) => {
+            let _ = child.kill();
+            let _ = child.wait();
+            Err(e)
+        }
+    }
+}
+
+/// Polls the env-server over `transport` until it reports its info, it exits, or
+/// [`ENV_SERVER_READY`] passes.
+fn wait_env_server(child: &mut Child, transport: Transport, ipc_name: &str, addr: &str) -> Result<ServiceInfo> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("probe runtime")?;
+    let deadline = Instant::now() + ENV_SERVER_READY;
+    loop {
+        if let Some(status) = child.try_wait().context("watching the env-server")? {
+            bail!("the env-server exited before it was ready ({status})");
+        }
+        let probe = match transport {
+            Transport::Ipc => {
+                IpcEnvClient::connect_with(ipc_name, IpcClientOptions { timeout: Duration::from_secs(5) })
+                    .and_then(|mut c| c.info_blocking())
+                    .map(ServiceInfo::from)
+                    .map_err(|e| anyhow!("iceoryx2 {ipc_name}: {e}"))
+            }
+            Transport::Grpc => rt.block_on(async {
+                let config =
+                    GrpcClientConfig { connect_timeout: Duration::from_secs(2), ..GrpcClientConfig::default() };
+                let info = tokio::time::timeout(Duration::from_secs(5), async {
+                    GrpcEnvClient::connect_with(addr, config).await?.info().await
+                });
+                match info.await {
+                    Ok(r) => r.map_err(|e| anyhow!("gRPC {addr}: {e}")),
+                    Err(_) => Err(anyhow!("gRPC {addr}: no answer within 5 s")),
+                }
+            }),
+        };
+        match probe {
+            Ok(info) => return Ok(info),
+            Err(e) if Instant::now() >= deadline => {
+                return Err(e.context(format!("the env-server did not answer within {ENV_SERVER_READY:?}")));
+            }
+            Err(e) => tracing::debug!("env-server not ready yet: {e:#}"),
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Closes the children's stdin (which tells them to stop) and waits for them, killing those
+/// still running after [`STOP_GRACE`].
+fn stop_children(children: &mut [Child], what: &str) {
+    for c in children.iter_mut() {
+        drop(c.stdin.take());
+    }
+    let deadline = Instant::now() + STOP_GRACE;
+    for c in children.iter_mut() {
+        loop {
+            match c.try_wait() {
+                Ok(Some(status)) => {
+                    if !status.success() {
+                        tracing::warn!(pid = c.id(), "{what} ended with {status}");
+                    }
+                    break;
+                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                _ => {
+                    tracing::warn!(pid = c.id(), "{what} did not stop; killing it");
+                    let _ = c.kill();
+                    let _ = c.wait();
+                    break;
+                }
+            }
+        }
+    }
 }
 
 /// Runs `cogmap train`.
@@ -210,9 +350,20 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     crate::learner::on_shutdown_signal(interrupted.clone())?;
 
     let exe = std::env::current_exe().context("locating the cogmap executable")?;
+    let run_name = format!("cogmap-train-{}", std::process::id());
+    let [learner_port, env_port] = free_ports()?;
     let link = match args.transport {
-        Transport::Ipc => vec!["--ipc".to_string(), format!("cogmap-train-{}", std::process::id())],
-        Transport::Grpc => vec!["--grpc".to_string(), format!("127.0.0.1:{}", free_port()?)],
+        Transport::Ipc => vec!["--ipc".to_string(), run_name.clone()],
+        Transport::Grpc => vec!["--grpc".to_string(), format!("127.0.0.1:{learner_port}")],
+    };
+    // The env-server comes first: the actors create their environments on it as they start.
+    let (mut env_server, env_flags) = if args.local_envs {
+        (Vec::new(), Vec::new())
+    } else {
+        let envs = actors * preset.envs_per_actor;
+        let (child, flags) =
+            start_env_server(&exe, args.transport, &format!("{run_name}-env"), env_port, envs, actors)?;
+        (vec![child], flags)
     };
     let out = args.out.display().to_string();
     let mut learner_args = vec!["learner".to_string()];
@@ -225,8 +376,11 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         "--seconds".into(),
         seconds.to_string(),
     ]);
+    if let Some(n) = args.max_updates {
+        learner_args.extend(["--max-updates".into(), n.to_string()]);
+    }
     let mut learner = spawn(&exe, &learner_args, Stdio::null())?;
-    tracing::info!(actors, seconds, transport = ?args.transport, "started the learner");
+    tracing::info!(actors, seconds, transport = ?args.transport, local_envs = args.local_envs, "started the learner");
     let mut children = Vec::new();
     for id in 0..actors {
         let mut a = vec!["actor".to_string()];
@@ -240,30 +394,15 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             args.seed.to_string(),
             "--exit-on-stdin-eof".into(),
         ]);
+        a.extend(env_flags.iter().cloned());
         children.push(spawn(&exe, &a, Stdio::piped())?);
     }
     let train_start = Instant::now();
     let status = learner.wait().context("waiting for the learner")?;
     let train_seconds = train_start.elapsed().as_secs_f64();
-    // Closing their stdin tells the actors to stop; one that does not is killed after a grace period.
-    for c in &mut children {
-        drop(c.stdin.take());
-    }
-    let deadline = Instant::now() + Duration::from_secs(20);
-    for c in &mut children {
-        loop {
-            match c.try_wait() {
-                Ok(Some(_)) => break,
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
-                _ => {
-                    tracing::warn!(pid = c.id(), "an actor did not stop; killing it");
-                    let _ = c.kill();
-                    let _ = c.wait();
-                    break;
-                }
-            }
-        }
-    }
+    // The actors first, then the server whose environments they drive.
+    stop_children(&mut children, "an actor");
+    stop_children(&mut env_server, "the env-server");
     if !status.success() {
         bail!("the learner failed ({status})");
     }
@@ -285,6 +424,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let summary = Summary {
         preset: preset.name.into(),
         transport: format!("{:?}", args.transport).to_lowercase(),
+        envs: if args.local_envs { "local" } else { "env-server" }.into(),
         actors,
         train_houses: preset.train_houses,
         test_houses: preset.test_houses,

@@ -95,3 +95,33 @@ fn killed_actor_and_resumed_learner() {
     );
     assert!(s0["chunks_lost"].as_u64().unwrap() < s0["chunks_sent"].as_u64().unwrap() / 10, "{s0}");
 }
+
+/// `cogmap train` with its own env-server child: the actor's environments live on the server,
+/// training reaches its update budget, the summary is written and the env-server is gone after.
+#[test]
+fn train_through_env_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let train = cogmap()
+        .args(["train", "--preset", "tiny", "--max-updates", "30", "--seconds", "600", "--out"])
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let env_service = format!("cogmap-train-{}-env", train.id());
+    let summary = finish(train);
+    assert_eq!(summary["envs"], "env-server", "{summary}");
+    assert!(summary["total_updates"].as_u64().unwrap() >= 30, "{summary}");
+    assert!(summary["total_frames"].as_u64().unwrap() > 0, "{summary}");
+    assert!(out.join("summary.json").is_file());
+    let probe = cogmap()
+        .args(["env-client", "--ipc", &env_service, "--steps", "1", "--envs", "1"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(!probe.success(), "the env-server {env_service} still answers after cogmap train ended");
+}

@@ -25,6 +25,27 @@ pub fn class_cross_entropy(logits: &Tensor, labels: &Tensor) -> Result<Tensor> {
     class_cross_entropy_masked(logits, labels, None)
 }
 
+/// Mean negative log-probability of the set of correct classes: `-log sum_{a in S} p(a)` per row,
+/// where `correct` (N, K) marks S with 1 (any other value: not in S). When several actions are
+/// optimal (the oracle's ties), this asks only that the policy put its mass on them, not on the one
+/// the dataset happened to label. Refuses a row with no correct class.
+pub fn set_cross_entropy(logits: &Tensor, correct: &Tensor) -> Result<Tensor> {
+    let (n, k) = logits.dims2()?;
+    if correct.dims() != [n, k] {
+        bail!("set_cross_entropy: sets {:?} for logits {:?}", correct.dims(), logits.dims());
+    }
+    let mask = correct.to_dtype(DType::F32)?.eq(1f64)?;
+    if mask.to_dtype(DType::U32)?.sum(1)?.to_vec1::<u32>()?.contains(&0) {
+        bail!("set_cross_entropy: a row has no correct class");
+    }
+    let logp = log_softmax(logits, D::Minus1)?;
+    let floor = logp.ones_like()?.affine(0.0, -1e4)?;
+    let x = mask.where_cond(&logp, &floor)?;
+    let m = x.max_keepdim(1)?.detach();
+    let lse = (x.broadcast_sub(&m)?.exp()?.sum_keepdim(1)?.log()? + m)?;
+    lse.neg()?.mean_all()
+}
+
 fn class_cross_entropy_masked(logits: &Tensor, labels: &Tensor, ignore: Option<u32>) -> Result<Tensor> {
     let (n, k) = logits.dims2()?;
     if labels.dims() != [n] {
@@ -264,6 +285,32 @@ mod tests {
 
     fn close(a: f32, b: f32, tol: f32) -> bool {
         (a - b).abs() <= tol * (1.0 + b.abs())
+    }
+
+    #[test]
+    fn set_cross_entropy_matches_hand_values() {
+        let dev = Device::Cpu;
+        // Row 0: logits (0, ln 2, ln 3), S = {1, 2}: p = 5/6. Row 1: S = {0}: the ordinary CE.
+        let logits = Tensor::from_vec(vec![0f32, 2f32.ln(), 3f32.ln(), 1.0, 2.0, 3.0], (2, 3), &dev).unwrap();
+        let sets = Tensor::from_vec(vec![0f32, 1.0, 1.0, 1.0, 0.0, 0.0], (2, 3), &dev).unwrap();
+        let got = set_cross_entropy(&logits, &sets).unwrap().to_scalar::<f32>().unwrap();
+        let ce1 = -(1f32.exp() / (1f32.exp() + 2f32.exp() + 3f32.exp())).ln();
+        let want = (-(5f32 / 6.0).ln() + ce1) / 2.0;
+        assert!(close(got, want, 1e-5), "{got} vs {want}");
+        // A singleton set is class_cross_entropy.
+        let one = Tensor::from_vec(vec![0f32, 0.0, 1.0, 0.0, 1.0, 0.0], (2, 3), &dev).unwrap();
+        let labels = Tensor::from_vec(vec![2u32, 1], 2, &dev).unwrap();
+        let a = set_cross_entropy(&logits, &one).unwrap().to_scalar::<f32>().unwrap();
+        let b = class_cross_entropy(&logits, &labels).unwrap().to_scalar::<f32>().unwrap();
+        assert!(close(a, b, 1e-5), "{a} vs {b}");
+        // The gradient moves mass into the set and nothing is NaN with a -1e4 floor.
+        let v = Var::from_tensor(&logits).unwrap();
+        let g = set_cross_entropy(v.as_tensor(), &sets).unwrap().backward().unwrap();
+        let g = g.get(v.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        assert!(g[0][0] > 0.0 && g[0][1] < 0.0 && g[0][2] < 0.0, "{g:?}");
+        assert!(g.iter().flatten().all(|x| x.is_finite()));
+        let empty = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
+        assert!(set_cross_entropy(&logits, &empty).is_err());
     }
 
     #[test]

@@ -2,8 +2,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use candle_core::{DType, Device, Tensor};
 use cogmap_dataset::{Dataset, Samples};
-use cogmap_models::loss::class_cross_entropy;
-use cogmap_models::nets::planner::FuserKind;
+use cogmap_models::loss::{class_cross_entropy, set_cross_entropy};
+use cogmap_models::nets::planner::{FuserKind, PlannerHead};
 use cogmap_models::nets::{Model, Planner, PlannerConfig};
 use cogmap_models::optim::{Adam, AdamConfig, Optimizer, clip_grad_norm};
 use cogmap_pretrain::batch::planner_batch;
@@ -63,7 +63,10 @@ fn main() {
         println!("  constant action {a}: val action_accuracy {:.3}", hit as f64 / val.n as f64);
     }
     let fuser = if std::env::var("PLAIN").is_ok() { FuserKind::Plain } else { FuserKind::TargetGated };
-    let cfg = PlannerConfig { fuser_hidden: 16, vi_iterations: iters, fuser, ..PlannerConfig::default() };
+    let head = if std::env::var("LAST").is_ok() { PlannerHead::LastValueCrop } else { PlannerHead::AllScales };
+    let cfg = PlannerConfig { fuser_hidden: 16, vi_iterations: iters, fuser, head, ..PlannerConfig::default() };
+    let set_loss = std::env::var("SETLOSS").is_ok();
+    println!("config {cfg:?} set_loss {set_loss}");
     let model = Model::<Planner>::new(&cfg, 1, &Device::Cpu).unwrap();
     if let Ok(f) = std::env::var("DAMP") {
         cogmap_pretrain::planner::damp_value_iteration(&model, f.parse().unwrap()).unwrap();
@@ -77,7 +80,12 @@ fn main() {
         let idx: Vec<usize> = (0..32).map(|_| rng.random_range(0..train.n)).collect();
         let b = planner_batch(&train, &idx, &[false; 32], &dev).unwrap();
         let out = model.net.forward(&b.input).unwrap();
-        let loss = class_cross_entropy(&out.logits, &b.actions).unwrap();
+        let loss = if set_loss {
+            let sets: Vec<f32> = b.optimal.iter().map(|&o| f32::from(o)).collect();
+            set_cross_entropy(&out.logits, &Tensor::from_vec(sets, (32, 6), &dev).unwrap()).unwrap()
+        } else {
+            class_cross_entropy(&out.logits, &b.actions).unwrap()
+        };
         let mut grads = loss.backward().unwrap();
         let gn = clip_grad_norm(&mut grads, &vars, 5.0).unwrap();
         adam.step(&grads).unwrap();

@@ -45,7 +45,7 @@ pub fn draw_episode(
         map.agent(last, [200, 40, 200]);
         map.agent(first, [240, 200, 20]);
     }
-    let policy = PlannerPolicy { net, device: device.clone() };
+    let policy = PlannerPolicy::greedy(net, device);
     let out = policy.outputs(&[env])?;
     let cells = net.config().map_size;
     let k = num_classes();

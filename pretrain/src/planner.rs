@@ -1,20 +1,24 @@
 //! The planner's task (thesis §4.4): 3-scale egocentric semantic maps and a one-hot target to the
-//! oracle's action, softmax cross-entropy; and the planner as a greedy policy over ground-truth
+//! oracle's action, trained with the cross-entropy of the set of optimal actions (the thesis uses
+//! the single expert action's; validation reports both); and the planner as a greedy policy over ground-truth
 //! semantic maps in simulator episodes.
 
 use candle_core::{Device, Tensor};
-use cogmap_dataset::PlannerSamples;
+use cogmap_dataset::{NUM_ACTIONS, PlannerSamples};
 use cogmap_env::episode::Env;
 use cogmap_env::nav::{Action, State};
 use cogmap_env::render::Pose;
 use cogmap_env::scene::Scene;
 use cogmap_env::topdown::semantic_pyramid;
-use cogmap_models::loss::class_cross_entropy;
+use cogmap_models::loss::{class_cross_entropy, set_cross_entropy};
 use cogmap_models::nets::planner::{PlannerInput, PlannerOutput};
 use cogmap_models::nets::{Model, Planner, PlannerConfig, one_hot};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use std::collections::BTreeMap;
 
-use crate::batch::planner_batch;
+use crate::batch::{PlannerBatch, planner_batch};
 use crate::error::{PretrainError, Result};
 use crate::eval::Policy;
 use crate::trainer::{Metrics, Task};
@@ -54,6 +58,13 @@ pub fn damp_value_iteration(model: &Model<Planner>, factor: f64) -> Result<()> {
 }
 
 /// Arg-max actions of a batch of logits.
+/// The optimal-action sets of a batch as a (B, 6) f32 tensor of 0/1.
+fn optimal_sets(b: &PlannerBatch, device: &Device) -> Result<Tensor> {
+    let sets: Vec<f32> = b.optimal.iter().map(|&o| f32::from(o)).collect();
+    let n = sets.len() / NUM_ACTIONS;
+    Ok(Tensor::from_vec(sets, (n, NUM_ACTIONS), device)?)
+}
+
 fn argmax(logits: &Tensor) -> Result<Vec<u32>> {
     Ok(logits.argmax(1)?.to_vec1::<u32>()?)
 }
@@ -75,18 +86,22 @@ impl Task for PlannerTask {
         self.train.n
     }
 
+    /// The set cross-entropy over every optimal action ([`set_cross_entropy`]): the oracle has
+    /// 2.5 optimal actions per state on average, and the label among them is an arbitrary pick.
     fn loss(&self, net: &Planner, idx: &[usize], mirror: &[bool]) -> Result<Tensor> {
         let b = planner_batch(&self.train, idx, mirror, &self.device)?;
-        Ok(class_cross_entropy(&net.forward(&b.input)?.logits, &b.actions)?)
+        Ok(set_cross_entropy(&net.forward(&b.input)?.logits, &optimal_sets(&b, &self.device)?)?)
     }
 
     fn validate(&self, net: &Planner) -> Result<Metrics> {
-        let (mut optimal, mut labelled, mut loss) = (0usize, 0usize, 0f64);
+        let (mut optimal, mut labelled, mut loss, mut label_loss) = (0usize, 0usize, 0f64, 0f64);
         let all: Vec<usize> = (0..self.val.n).collect();
         for chunk in all.chunks(EVAL_BATCH) {
             let b = planner_batch(&self.val, chunk, &vec![false; chunk.len()], &self.device)?;
             let logits = net.forward(&b.input)?.logits;
-            loss += f64::from(class_cross_entropy(&logits, &b.actions)?.to_scalar::<f32>()?) * chunk.len() as f64;
+            loss += f64::from(set_cross_entropy(&logits, &optimal_sets(&b, &self.device)?)?.to_scalar::<f32>()?)
+                * chunk.len() as f64;
+            label_loss += f64::from(class_cross_entropy(&logits, &b.actions)?.to_scalar::<f32>()?) * chunk.len() as f64;
             let want = b.actions.to_vec1::<u32>()?;
             for (k, a) in argmax(&logits)?.into_iter().enumerate() {
                 optimal += usize::from(b.optimal[k * 6 + a as usize] != 0);
@@ -98,6 +113,7 @@ impl Task for PlannerTask {
             ("action_accuracy".to_string(), optimal as f64 / n),
             ("label_accuracy".to_string(), labelled as f64 / n),
             ("loss".to_string(), loss / n),
+            ("label_loss".to_string(), label_loss / n),
         ]))
     }
 
@@ -141,15 +157,31 @@ pub fn observe(scenes: &[(&Scene, State, u8)], classes: usize, cells: usize, dev
     Ok(PlannerInput { maps, target: one_hot(&targets, classes, device)? })
 }
 
-/// The planner as a greedy policy: the arg-max of its logits on the ground-truth maps.
+/// The planner as a policy on the ground-truth maps: greedy (the arg-max of its logits) or, with
+/// `sample`, drawing from its softmax with one seeded stream per episode. A memoryless greedy
+/// policy repeats itself wherever it is wrong twice in a row (turn left, turn right, ...); sampling
+/// is how the thesis's A3C policies act and breaks such loops.
 pub struct PlannerPolicy<'a> {
     /// The network.
     pub net: &'a Planner,
     /// Where tensors live.
     pub device: Device,
+    /// `Some(seed)`: sample actions, episode `i` from a stream seeded by (`seed`, `i`).
+    pub sample: Option<u64>,
+    rngs: BTreeMap<usize, ChaCha8Rng>,
 }
 
-impl PlannerPolicy<'_> {
+impl<'a> PlannerPolicy<'a> {
+    /// The greedy policy of `net`.
+    pub fn greedy(net: &'a Planner, device: &Device) -> Self {
+        Self { net, device: device.clone(), sample: None, rngs: BTreeMap::new() }
+    }
+
+    /// The policy sampling from `net`'s softmax with streams seeded by `seed`.
+    pub fn sampled(net: &'a Planner, device: &Device, seed: u64) -> Self {
+        Self { net, device: device.clone(), sample: Some(seed), rngs: BTreeMap::new() }
+    }
+
     /// The planner's outputs at the current states of `envs`.
     pub fn outputs(&self, envs: &[&Env]) -> Result<PlannerOutput> {
         let cfg = cogmap_models::nets::Network::config(self.net);
@@ -173,9 +205,33 @@ impl PlannerPolicy<'_> {
 }
 
 impl Policy for PlannerPolicy<'_> {
-    fn act(&mut self, _ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>> {
+    fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>> {
         let obs: Vec<(&Scene, State, u8)> =
             envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect();
-        self.actions_at(&obs)
+        let Some(seed) = self.sample else { return self.actions_at(&obs) };
+        let cfg = cogmap_models::nets::Network::config(self.net);
+        let mut out = Vec::with_capacity(obs.len());
+        for (chunk, ids) in obs.chunks(EVAL_BATCH).zip(ids.chunks(EVAL_BATCH)) {
+            let input = observe(chunk, cfg.num_classes, cfg.map_size, &self.device)?;
+            let probs = candle_nn::ops::softmax(&self.net.forward(&input)?.logits, 1)?.to_vec2::<f32>()?;
+            for (row, &id) in probs.iter().zip(ids) {
+                let rng = self
+                    .rngs
+                    .entry(id)
+                    .or_insert_with(|| ChaCha8Rng::seed_from_u64(crate::trainer::mix(seed, id as u64)));
+                let u: f32 = rng.random();
+                let mut acc = 0.0;
+                let mut pick = row.len().saturating_sub(1);
+                for (a, &p) in row.iter().enumerate() {
+                    acc += p;
+                    if u < acc {
+                        pick = a;
+                        break;
+                    }
+                }
+                out.push(Action::from_index(pick as u32).unwrap_or(Action::MoveForward));
+            }
+        }
+        Ok(out)
     }
 }

@@ -171,11 +171,11 @@ pub fn plan(kind: Kind, preset: Preset, out: &Path) -> Plan {
                 PlannerConfig::default()
             });
             run.train = TrainConfig {
-                steps: if quick { 1000 } else { 6000 },
+                steps: if quick { 600 } else { 6000 },
                 batch: 32,
                 lr: 2e-3,
-                eval_every: 250,
-                checkpoint_every: 250,
+                eval_every: if quick { 150 } else { 250 },
+                checkpoint_every: if quick { 150 } else { 250 },
                 ..TrainConfig::default()
             };
             run.val = ValConfig { houses: 10, samples_per_house: 60, ..ValConfig::default() };

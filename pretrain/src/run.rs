@@ -353,8 +353,11 @@ fn train_and_draw<T: Task>(
 }
 
 /// Per-setting figures of the planner against the random baseline.
-fn setting_json(planner: &Summary, random: &Summary, accuracy: f64, path_states: usize) -> Value {
+fn setting_json(planner: &Summary, sampled: &Summary, random: &Summary, accuracy: f64, path_states: usize) -> Value {
     json!({
+        "sampled_success_rate": round4(sampled.success_rate),
+        "sampled_average_length": round4(sampled.average_length),
+        "sampled_success_average_length": round4(sampled.success_average_length),
         "action_accuracy": round4(accuracy),
         "oracle_path_states": path_states,
         "success_rate": round4(planner.success_rate),
@@ -379,7 +382,7 @@ fn planner_setting(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Value, Vec<EpisodeRecord>)> {
-    let mut policy = PlannerPolicy { net, device: device.clone() };
+    let mut policy = PlannerPolicy::greedy(net, device);
     // action accuracy along the oracle's paths of the same episodes
     let envs = eval::start_envs(worlds, specs, camera, opts.max_steps)?;
     let paths = eval::oracle_paths(&envs);
@@ -399,11 +402,17 @@ fn planner_setting(
         progress.advance(t as u64, &format!("{active} running"));
     })?;
     progress.end();
+    let mut sampled = PlannerPolicy::sampled(net, device, mix(opts.seed, 23));
+    progress.begin(&format!("{name}: sampled planner episodes"), u64::from(opts.max_steps), 0);
+    let sampled_records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut sampled, |t, active| {
+        progress.advance(t as u64, &format!("{active} running"));
+    })?;
+    progress.end();
     let mut random = RandomPolicy::new(mix(opts.seed, 17));
     let random_records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut random, |_, _| {})?;
-    let (p, r) = (eval::summarize(&records), eval::summarize(&random_records));
-    tracing::info!(setting = name, planner = ?p, random = ?r, accuracy, "planner episodes");
-    Ok((setting_json(&p, &r, accuracy, obs.len()), records))
+    let (p, s, r) = (eval::summarize(&records), eval::summarize(&sampled_records), eval::summarize(&random_records));
+    tracing::info!(setting = name, planner = ?p, sampled = ?s, random = ?r, accuracy, "planner episodes");
+    Ok((setting_json(&p, &s, &r, accuracy, obs.len()), records))
 }
 
 /// The planner's episode evaluation: held-out episodes in the training houses and episodes in
@@ -442,7 +451,15 @@ fn evaluate_planner(
     }
     // the top-level keys are the held-out episodes in the training houses
     if let Some(Value::Object(first)) = out.get("train_houses").cloned() {
-        for k in ["action_accuracy", "success_rate", "random_success_rate", "average_length", "random_average_length"] {
+        for k in [
+            "action_accuracy",
+            "success_rate",
+            "sampled_success_rate",
+            "random_success_rate",
+            "average_length",
+            "sampled_average_length",
+            "random_average_length",
+        ] {
             if let Some(v) = first.get(k) {
                 out.insert(k.to_string(), v.clone());
             }

@@ -29,7 +29,7 @@ use crate::ops::{BatchNorm2d, Conv2d, Conv2dConfig};
 use crate::optim::OptimizerState;
 
 pub use mapper::{Mapper, MapperConfig, ViewFusion};
-pub use planner::{FuserKind, Planner, PlannerConfig, PlannerInput, PlannerOutput, ValueIteration};
+pub use planner::{FuserKind, Planner, PlannerConfig, PlannerHead, PlannerInput, PlannerOutput, ValueIteration};
 pub use policy::{Policy, PolicyConfig, PolicyInput, PolicyOutput, PolicyVariant};
 pub use segmenter::{Segmenter, SegmenterConfig};
 

@@ -5,8 +5,11 @@
 //! the map, the one-hot target and the previous scale's value map (its central part, up-sampled to
 //! `S x S`, so that it covers the same ground; zeros at the first scale) into a reward map; a
 //! value-iteration module then runs K iterations of `Q = conv([R, V])` (one channel per abstract
-//! action) and `V = max_a Q`. The last scale's value map, centre-cropped around the agent, passes 2
-//! fully connected layers to the action logits (softmax = the policy). The reward and value map of
+//! action) and `V = max_a Q`. In the thesis the last scale's value map, centre-cropped around the
+//! agent, passes 2 fully connected layers to the action logits (softmax = the policy); that crop
+//! spans less than one move at 1 m, and a planner trained so does no better than a constant
+//! action. By default ([`PlannerHead::AllScales`]) the head reads, at every scale, VIN's attention
+//! (the Q vector of the agent's cell) and the value map's centre crop. The reward and value map of
 //! every scale are returned, so that they can be drawn (thesis Fig. 4.4).
 //!
 //! The thesis found that its fuser did not learn which category is the target: concatenating a
@@ -33,6 +36,21 @@ pub enum FuserKind {
     TargetGated,
 }
 
+/// What the head reads to choose the action.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerHead {
+    /// The thesis's: the centre crop of the last (finest) scale's value map. At 1 m and 32 cells
+    /// an 8-cell crop spans 25 cm, less than one 0.2 m move, so the head barely sees where the
+    /// values rise: kept for comparison.
+    LastValueCrop,
+    /// VIN's attention at every scale: the Q vector of the agent's cell (the mean over the
+    /// central cells) and the centre crop of the value map, of each scale, coarsest first. At
+    /// 4 m the crop spans the cells that one move reaches, so the head can compare them.
+    #[default]
+    AllScales,
+}
+
 /// Sizes of the [`Planner`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -54,7 +72,10 @@ pub struct PlannerConfig {
     pub vi_actions: usize,
     /// Value-iteration iterations K per scale.
     pub vi_iterations: usize,
-    /// Side of the centre crop of the last value map fed to the head.
+    /// What the head reads.
+    #[serde(default)]
+    pub head: PlannerHead,
+    /// Side of the centre crop of the value map(s) fed to the head.
     pub crop: usize,
     /// Width of the head's hidden fully connected layer.
     pub fc_hidden: usize,
@@ -73,6 +94,7 @@ impl Default for PlannerConfig {
             target_embedding: 8,
             vi_actions: 8,
             vi_iterations: 15,
+            head: PlannerHead::AllScales,
             crop: 8,
             fc_hidden: 128,
             num_actions: NUM_ACTIONS,
@@ -92,6 +114,7 @@ impl PlannerConfig {
             target_embedding: 4,
             vi_actions: 4,
             vi_iterations: 5,
+            head: PlannerHead::AllScales,
             crop: 4,
             fc_hidden: 32,
             num_actions: NUM_ACTIONS,
@@ -177,12 +200,21 @@ impl ValueIteration {
 
     /// The value map (B, 1, H, W) after the iterations over the reward map `r` (B, 1, H, W).
     pub fn forward(&self, r: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_q(r)?.0)
+    }
+
+    /// The value map (B, 1, H, W) and the last iteration's Q map (B, actions, H, W); with no
+    /// iterations, V = 0 and Q is computed once from it.
+    pub fn forward_q(&self, r: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut v = r.zeros_like()?;
-        for _ in 0..self.iterations {
-            let q = self.conv.forward(&Tensor::cat(&[r, &v], 1)?)?;
+        let mut q = self.conv.forward(&Tensor::cat(&[r, &v], 1)?)?;
+        for k in 0..self.iterations {
+            if k > 0 {
+                q = self.conv.forward(&Tensor::cat(&[r, &v], 1)?)?;
+            }
             v = q.max_keepdim(1)?;
         }
-        Ok(v)
+        Ok((v, q))
     }
 }
 
@@ -234,7 +266,11 @@ impl Planner {
                 vi: ValueIteration::new(vb.pp("vi"), cfg.vi_actions, cfg.vi_iterations)?,
             });
         }
-        let fc1 = candle_nn::linear(cfg.crop * cfg.crop, cfg.fc_hidden, vb.pp("fc1"))?;
+        let head_in = match cfg.head {
+            PlannerHead::LastValueCrop => cfg.crop * cfg.crop,
+            PlannerHead::AllScales => cfg.scale_extents_m.len() * (cfg.crop * cfg.crop + cfg.vi_actions),
+        };
+        let fc1 = candle_nn::linear(head_in, cfg.fc_hidden, vb.pp("fc1"))?;
         let fc2 = candle_nn::linear(cfg.fc_hidden, cfg.num_actions, vb.pp("fc2"))?;
         Ok(Self { cfg: cfg.clone(), scales, embedding, fc1, fc2 })
     }
@@ -258,7 +294,9 @@ impl Planner {
                 input.target.matmul(e)?.reshape((b, k, 1, 1))?.broadcast_as((b, k, s, s))?.contiguous()?
             }
         };
-        let (mut rewards, mut values) = (Vec::new(), Vec::new());
+        let (mut rewards, mut values, mut features) = (Vec::new(), Vec::new(), Vec::new());
+        // The agent's cell: the central cell, or the mean of the central 2 x 2 at an even size.
+        let agent = 2 - s % 2;
         for (i, (map, scale)) in input.maps.iter().zip(&self.scales).enumerate() {
             if map.dims() != [b, c, s, s] {
                 bail!("planner: map of scale {i} {:?}, expected ({b}, {c}, {s}, {s})", map.dims());
@@ -275,12 +313,19 @@ impl Planner {
             parts.push(prev);
             let h = scale.hidden.forward(&Tensor::cat(&parts, 1)?)?.relu()?;
             let r = scale.reward.forward(&h)?;
-            let v = scale.vi.forward(&r)?;
+            let (v, q) = scale.vi.forward_q(&r)?;
+            if cfg.head == PlannerHead::AllScales {
+                features.push(centre_crop(&q, agent)?.mean((2, 3))?);
+                features.push(centre_crop(&v, cfg.crop)?.flatten_from(1)?);
+            }
             rewards.push(r);
             values.push(v);
         }
         let Some(last) = values.last() else { bail!("planner: no scales") };
-        let x = centre_crop(last, cfg.crop)?.flatten_from(1)?;
+        let x = match cfg.head {
+            PlannerHead::LastValueCrop => centre_crop(last, cfg.crop)?.flatten_from(1)?,
+            PlannerHead::AllScales => Tensor::cat(&features, 1)?,
+        };
         let logits = self.fc2.forward(&self.fc1.forward(&x)?.relu()?)?;
         Ok(PlannerOutput { logits, rewards, values })
     }
@@ -325,8 +370,15 @@ mod tests {
 
     #[test]
     fn output_shapes_default_and_tiny_for_both_fusers() {
-        for fuser in [FuserKind::Plain, FuserKind::TargetGated] {
-            for cfg in [PlannerConfig { fuser, ..PlannerConfig::default() }, PlannerConfig::tiny(fuser)] {
+        for (fuser, head) in [
+            (FuserKind::Plain, PlannerHead::AllScales),
+            (FuserKind::TargetGated, PlannerHead::AllScales),
+            (FuserKind::TargetGated, PlannerHead::LastValueCrop),
+        ] {
+            for cfg in [
+                PlannerConfig { fuser, head, ..PlannerConfig::default() },
+                PlannerConfig { head, ..PlannerConfig::tiny(fuser) },
+            ] {
                 let m = Model::<Planner>::new(&cfg, 1, &Device::Cpu).unwrap();
                 let out = m.net.forward(&input(&cfg, 2, 0).0).unwrap();
                 assert_eq!(out.logits.dims(), [2, NUM_ACTIONS]);
@@ -364,6 +416,25 @@ mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn the_head_sees_every_scale_and_v_is_the_max_of_q() {
+        let cfg = PlannerConfig::tiny(FuserKind::TargetGated);
+        let m = Model::<Planner>::new(&cfg, 2, &Device::Cpu).unwrap();
+        let vi = &m.net.scales[0].vi;
+        let r = Tensor::randn(0f32, 1.0, (2, 1, 8, 8), &Device::Cpu).unwrap();
+        let (v, q) = vi.forward_q(&r).unwrap();
+        assert_eq!(q.dims(), [2, cfg.vi_actions, 8, 8]);
+        let max = q.max_keepdim(1).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(v.flatten_all().unwrap().to_vec1::<f32>().unwrap(), max);
+        assert_eq!(vi.forward(&r).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(), max);
+        // The coarsest map reaches the logits.
+        let (x, _) = input(&cfg, 1, 9);
+        let mut y = x.clone();
+        y.maps[0] = y.maps[0].zeros_like().unwrap();
+        let (a, b) = (m.net.forward(&x).unwrap(), m.net.forward(&y).unwrap());
+        assert_ne!(a.logits.to_vec2::<f32>().unwrap(), b.logits.to_vec2::<f32>().unwrap());
     }
 
     #[test]

@@ -3,9 +3,11 @@
 //! next observation as the policy's f32 planes). [`LocalEnvs`] steps in-process [`Env`]s;
 //! [`RemoteEnvs`] drives environments on one or more env-servers (iceoryx2 on this host, gRPC
 //! otherwise), one `StepRequest` per server for all of its environments, and builds exactly the
-//! planes [`ground_truth`] builds from the server's observations. A server that goes away is
-//! reconnected with backoff and its environments are created again; the step then reports
-//! [`Stepped::Restarted`] so that the actor drops the chunk in progress.
+//! planes [`ground_truth`] builds from the server's observations. Either batch can instead make
+//! the predicted planes of a frozen mapper and segmenter ([`Predictor`]) from the RGB cross-views
+//! (an env-server is then asked for RGB only), one batched prediction per step and server. A
+//! server that goes away is reconnected with backoff and its environments are created again; the
+//! step then reports [`Stepped::Restarted`] so that the actor drops the chunk in progress.
 
 use std::fmt;
 use std::str::FromStr;
@@ -22,6 +24,7 @@ use cogmap_env::service::ipc::{IpcClientOptions, IpcEnvClient, ObservationView};
 use cogmap_env::service::pool::{self, HouseSource, Observation};
 use cogmap_learner::EpisodeSummary;
 use cogmap_learner::obs::{ObsError, ObsSpec, ground_truth};
+use cogmap_learner::predicted::{Predictor, PredictorPaths, ViewsRef};
 use cogmap_link::Reconnect;
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use tonic::Code;
@@ -88,18 +91,35 @@ pub struct LocalEnvs {
     envs: Vec<Env>,
     policy: PolicyConfig,
     obs: ObsSpec,
+    predictor: Option<Arc<Predictor>>,
 }
 
 impl fmt::Debug for LocalEnvs {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("LocalEnvs").field("envs", &self.envs.len()).finish()
+        f.debug_struct("LocalEnvs")
+            .field("envs", &self.envs.len())
+            .field("predicted", &self.predictor.as_ref().map(|p| p.paths()))
+            .finish()
     }
 }
 
 impl LocalEnvs {
-    /// A batch over `envs`, observed for `policy` as `obs` says.
+    /// A batch over `envs`, observed for `policy` as `obs` says (ground truth).
     pub fn new(envs: Vec<Env>, policy: PolicyConfig, obs: ObsSpec) -> Self {
-        Self { envs, policy, obs }
+        Self { envs, policy, obs, predictor: None }
+    }
+
+    /// A batch over `envs` whose planes `predictor` makes from the rendered cross-views (it must
+    /// have been loaded for `policy`).
+    pub fn predicted(envs: Vec<Env>, policy: PolicyConfig, obs: ObsSpec, predictor: Arc<Predictor>) -> Self {
+        Self { envs, policy, obs, predictor: Some(predictor) }
+    }
+
+    fn planes(&self) -> Result<Vec<Planes>, ActorError> {
+        match &self.predictor {
+            Some(p) => Ok(p.predict_envs(&self.envs)?),
+            None => Ok(self.envs.iter().map(|e| ground_truth(e, &self.policy, &self.obs)).collect::<Result<_, _>>()?),
+        }
     }
 
     /// The environments.
@@ -114,12 +134,12 @@ impl EnvBatch for LocalEnvs {
     }
 
     fn observations(&mut self) -> Result<Vec<Planes>, ActorError> {
-        Ok(self.envs.iter().map(|e| ground_truth(e, &self.policy, &self.obs)).collect::<Result<Vec<_>, _>>()?)
+        self.planes()
     }
 
     fn step(&mut self, actions: &[Action], _stop: &AtomicBool) -> Result<Stepped, ActorError> {
         check_actions(actions.len(), self.envs.len())?;
-        let mut out = Vec::with_capacity(self.envs.len());
+        let mut moved = Vec::with_capacity(self.envs.len());
         for (env, &action) in self.envs.iter_mut().zip(actions) {
             let r = env.step(action);
             let end = r.done.then(|| {
@@ -129,9 +149,10 @@ impl EnvBatch for LocalEnvs {
             if end.is_some() {
                 env.reset()?;
             }
-            let next = ground_truth(env, &self.policy, &self.obs)?;
-            out.push(Transition { reward: r.reward, end, next });
+            moved.push((r.reward, end));
         }
+        let planes = self.planes()?;
+        let out = moved.into_iter().zip(planes).map(|((reward, end), next)| Transition { reward, end, next }).collect();
         Ok(Stepped::Moved(out))
     }
 
@@ -193,6 +214,9 @@ pub struct RemoteConfig {
     pub policy: PolicyConfig,
     /// How the planes are made.
     pub obs: ObsSpec,
+    /// Predict the planes with these frozen networks from the servers' RGB cross-views
+    /// (`None`: the servers' ground truth).
+    pub predicted: Option<PredictorPaths>,
     /// Backoff between connection attempts; the first connection gives up after
     /// `give_up_after`, a lost server is retried until `stop`.
     pub reconnect: Reconnect,
@@ -254,6 +278,7 @@ impl Track {
 /// Environments on one or more env-servers.
 pub struct RemoteEnvs {
     cfg: RemoteConfig,
+    predictor: Option<Arc<Predictor>>,
     spec: pool::ObsSpec,
     servers: Vec<Server>,
     first: Vec<Planes>,
@@ -286,8 +311,19 @@ fn retryable(e: &ClientError) -> bool {
 
 impl RemoteEnvs {
     /// Connects to every server and creates the environments there; a server that cannot be
-    /// reached within `cfg.reconnect.give_up_after` (or refuses the environments) is an error.
+    /// reached within `cfg.reconnect.give_up_after` (or refuses the environments) is an error, and
+    /// so are predictor checkpoints that do not load or do not fit the policy (checked first).
     pub fn connect(cfg: RemoteConfig) -> Result<Self, ActorError> {
+        let predictor = match &cfg.predicted {
+            Some(paths) => Some(Arc::new(Predictor::load(paths, &cfg.policy, &cfg.obs)?)),
+            None => None,
+        };
+        Self::connect_with(cfg, predictor)
+    }
+
+    /// [`RemoteEnvs::connect`] with an already loaded predictor (`cfg.predicted` is not read):
+    /// `Some` makes predicted planes, `None` ground truth.
+    pub fn connect_with(cfg: RemoteConfig, predictor: Option<Arc<Predictor>>) -> Result<Self, ActorError> {
         if cfg.servers.is_empty() || cfg.envs < cfg.servers.len() || cfg.houses == 0 {
             return Err(ActorError::Config(format!(
                 "{} environments over {} env-servers and {} houses: every server needs at least one \
@@ -297,7 +333,7 @@ impl RemoteEnvs {
                 cfg.houses
             )));
         }
-        let spec = remote_spec(&cfg.policy, &cfg.obs)?;
+        let spec = remote_spec(&cfg.policy, &cfg.obs, predictor.is_some())?;
         let rt = if cfg.servers.iter().any(|s| matches!(s, EnvServerAddr::Grpc(_))) {
             Some(
                 tokio::runtime::Builder::new_multi_thread()
@@ -331,7 +367,8 @@ impl RemoteEnvs {
                 s
             })
             .collect();
-        let mut me = Self { cfg, spec, servers, first: Vec::new(), rt, attempts: Arc::new(AtomicU64::new(0)) };
+        let mut me =
+            Self { cfg, predictor, spec, servers, first: Vec::new(), rt, attempts: Arc::new(AtomicU64::new(0)) };
         let mut planes = Vec::with_capacity(me.cfg.envs);
         for k in 0..me.servers.len() {
             let deadline = Instant::now() + me.cfg.reconnect.give_up_after;
@@ -420,12 +457,9 @@ impl RemoteEnvs {
         if obs.len() != s.count {
             return Err(err(ClientError::Protocol(format!("{} observations for {} environments", obs.len(), s.count))));
         }
-        let mut planes = Vec::with_capacity(obs.len());
-        for o in &obs {
-            let r = ObsRef::of(o);
-            planes.push(planes_of(&r, &self.cfg.policy, &self.cfg.obs).map_err(ActorError::Obs)?);
-            s.tracks.push(Track::start(&r));
-        }
+        let refs: Vec<ObsRef<'_>> = obs.iter().map(ObsRef::of).collect();
+        let planes = planes_batch(&refs, &self.cfg.policy, &self.cfg.obs, self.predictor.as_deref())?;
+        s.tracks = refs.iter().map(Track::start).collect();
         s.ids = obs.iter().map(|o| o.env_id).collect();
         s.conn = Some(conn);
         s.created += 1;
@@ -433,13 +467,20 @@ impl RemoteEnvs {
     }
 }
 
+/// How a batch's observations become planes.
+#[derive(Clone, Copy)]
+struct Planer<'a> {
+    policy: &'a PolicyConfig,
+    spec: &'a ObsSpec,
+    predictor: Option<&'a Predictor>,
+}
+
 /// Steps one server's environments with one request; `Err` carries the client error.
 fn step_server(
     s: &mut Server,
     rt: Option<&tokio::runtime::Runtime>,
     actions: &[u32],
-    policy: &PolicyConfig,
-    obs_spec: &ObsSpec,
+    planer: Planer<'_>,
 ) -> Result<Result<Vec<Transition>, ActorError>, ClientError> {
     let Server { conn, ids, tracks, .. } = s;
     match conn {
@@ -452,31 +493,46 @@ fn step_server(
                         tracks.len()
                     )));
                 }
-                convert(views.iter().map(ObsRef::view), tracks, policy, obs_spec)
+                convert(&views.iter().map(ObsRef::view).collect::<Vec<_>>(), tracks, planer)
             })
             .map_err(ClientError::from),
         Some(Conn::Grpc(c)) => {
             let rt = rt.ok_or_else(|| ClientError::Protocol("no gRPC runtime".into()))?;
             let obs = rt.block_on(c.step(ids, actions))?;
-            Ok(convert(obs.iter().map(ObsRef::of), tracks, policy, obs_spec))
+            Ok(convert(&obs.iter().map(ObsRef::of).collect::<Vec<_>>(), tracks, planer))
         }
         None => Err(ClientError::Disconnected("not connected".into())),
     }
 }
 
 /// The transitions of one server's observations, accounting the episodes in `tracks`.
-fn convert<'a>(
-    views: impl Iterator<Item = ObsRef<'a>>,
-    tracks: &mut [Track],
+fn convert(views: &[ObsRef<'_>], tracks: &mut [Track], planer: Planer<'_>) -> Result<Vec<Transition>, ActorError> {
+    let planes = planes_batch(views, planer.policy, planer.spec, planer.predictor)?;
+    Ok(views
+        .iter()
+        .zip(tracks.iter_mut())
+        .zip(planes)
+        .map(|((r, t), next)| Transition { reward: r.reward, end: t.step(r), next })
+        .collect())
+}
+
+/// The planes of a batch of env-server observations: [`planes_of`] each, or one batched
+/// prediction of `predictor` from their RGB cross-views and targets.
+pub fn planes_batch(
+    views: &[ObsRef<'_>],
     policy: &PolicyConfig,
     spec: &ObsSpec,
-) -> Result<Vec<Transition>, ActorError> {
-    let mut out = Vec::with_capacity(tracks.len());
-    for (r, t) in views.zip(tracks.iter_mut()) {
-        let next = planes_of(&r, policy, spec)?;
-        out.push(Transition { reward: r.reward, end: t.step(&r), next });
+    predictor: Option<&Predictor>,
+) -> Result<Vec<Planes>, ActorError> {
+    let Some(p) = predictor else {
+        return Ok(views.iter().map(|r| planes_of(r, policy, spec)).collect::<Result<_, _>>()?);
+    };
+    let side = policy.image_size;
+    if let Some(o) = views.iter().find(|o| o.width as usize != side || o.height as usize != side) {
+        return Err(ObsError::Camera { width: o.width as usize, height: o.height as usize, side }.into());
     }
-    Ok(out)
+    let batch: Vec<ViewsRef<'_>> = views.iter().map(|o| ViewsRef { rgb: o.rgb, target: o.target }).collect();
+    Ok(p.predict(&batch)?)
 }
 
 impl EnvBatch for RemoteEnvs {
@@ -491,9 +547,10 @@ impl EnvBatch for RemoteEnvs {
     fn step(&mut self, actions: &[Action], stop: &AtomicBool) -> Result<Stepped, ActorError> {
         check_actions(actions.len(), self.cfg.envs)?;
         let actions: Vec<u32> = actions.iter().map(|&a| a as u32).collect();
-        let (policy, obs_spec, rt) = (&self.cfg.policy, &self.cfg.obs, self.rt.as_ref());
+        let planer = Planer { policy: &self.cfg.policy, spec: &self.cfg.obs, predictor: self.predictor.as_deref() };
+        let rt = self.rt.as_ref();
         let results: Vec<Result<Result<Vec<Transition>, ActorError>, ClientError>> = if self.servers.len() == 1 {
-            self.servers.iter_mut().map(|s| step_server(s, rt, &actions, policy, obs_spec)).collect()
+            self.servers.iter_mut().map(|s| step_server(s, rt, &actions, planer)).collect()
         } else {
             std::thread::scope(|scope| {
                 let handles: Vec<_> = self
@@ -501,7 +558,7 @@ impl EnvBatch for RemoteEnvs {
                     .iter_mut()
                     .map(|s| {
                         let a = &actions[s.first..s.first + s.count];
-                        scope.spawn(move || step_server(s, rt, a, policy, obs_spec))
+                        scope.spawn(move || step_server(s, rt, a, planer))
                     })
                     .collect();
                 handles
@@ -547,8 +604,10 @@ impl EnvBatch for RemoteEnvs {
     }
 }
 
-/// The env-server observation spec that carries what [`ground_truth`] builds for `policy`.
-pub fn remote_spec(policy: &PolicyConfig, obs: &ObsSpec) -> Result<pool::ObsSpec, ObsError> {
+/// The env-server observation spec that carries what [`ground_truth`] builds for `policy`, or
+/// with `predicted` what a [`Predictor`] needs (the RGB cross-views; the target category comes
+/// with every observation).
+pub fn remote_spec(policy: &PolicyConfig, obs: &ObsSpec, predicted: bool) -> Result<pool::ObsSpec, ObsError> {
     let side = policy.image_size;
     let base = pool::ObsSpec {
         width: side,
@@ -562,6 +621,9 @@ pub fn remote_spec(policy: &PolicyConfig, obs: &ObsSpec) -> Result<pool::ObsSpec
         map_size: policy.map_size.max(1),
         map_extent: obs.map_extent,
     };
+    if predicted {
+        return Ok(pool::ObsSpec { rgb: true, ..base });
+    }
     Ok(match policy.variant {
         PolicyVariant::Ours => pool::ObsSpec { free_space_map: true, target_mask: true, ..base },
         PolicyVariant::Aop => {
@@ -602,6 +664,8 @@ pub struct ObsRef<'a> {
     pub success: bool,
     /// Oracle distance from the (possibly new) episode's start.
     pub episode_min_steps: u32,
+    /// Class id of the (possibly new) episode's target category.
+    pub target: u8,
     /// View width.
     pub width: u32,
     /// View height.
@@ -654,6 +718,7 @@ impl<'a> ObsRef<'a> {
             done: o.done,
             success: o.success,
             episode_min_steps: o.episode_min_steps,
+            target: o.target.class_id(),
             width: o.width,
             height: o.height,
             map_size: o.map_size,
@@ -673,6 +738,7 @@ impl<'a> ObsRef<'a> {
             done: o.done,
             success: o.success,
             episode_min_steps: o.episode_min_steps,
+            target: o.target.class_id(),
             width: o.width,
             height: o.height,
             map_size: o.map_size,

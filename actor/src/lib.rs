@@ -1,6 +1,7 @@
 //! cogmap's actor as a transport-free library: it drives an [`EnvBatch`] (in-process environments,
 //! [`LocalEnvs`], or environments on env-servers, [`RemoteEnvs`]) whose observations are the
-//! policy's ground-truth planes ([`cogmap_learner::obs`]), runs one batched
+//! policy's ground-truth planes ([`cogmap_learner::obs`]) or the predicted ones of a frozen mapper
+//! and segmenter ([`cogmap_learner::predicted`]), runs one batched
 //! forward pass per step with its [`PolicyReplica`], samples actions with a seeded RNG, and every
 //! `chunk_steps` steps per environment hands one encoded [`Chunk`] per environment to a
 //! [`ChunkSink`]. Between chunks it polls a [`WeightSource`] (never blocking, never going back to
@@ -20,6 +21,7 @@ use cogmap_env::render::Camera;
 use cogmap_env::service::client::ClientError;
 use cogmap_env::service::pool::env_seed;
 use cogmap_learner::obs::{ObsError, ObsSpec, batch_input};
+use cogmap_learner::predicted::PredictError;
 use cogmap_learner::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, LearnerError, PolicyReplica, WeightsSnapshot};
 use cogmap_link::{ChunkSink, LinkError, Reconnect, WeightSource};
 use cogmap_models::nets::PolicyConfig;
@@ -42,6 +44,9 @@ pub enum ActorError {
     /// An observation could not be built.
     #[error("observation: {0}")]
     Obs(#[from] ObsError),
+    /// The predicted planes could not be made (or their networks loaded).
+    #[error("predicted representation: {0}")]
+    Predict(#[from] PredictError),
     /// The policy's forward pass failed.
     #[error("policy inference: {0}")]
     Candle(#[from] candle_core::Error),

@@ -41,7 +41,7 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
     let mut actor = Actor::new(cfg, envs).unwrap();
     let eval = EvalConfig { episodes_per_house: 40, max_steps: 100, min_distance: 5, seed: 3, ..EvalConfig::default() };
     let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &eval).unwrap();
-    let (before, _) = evaluate(&EvalPolicy::Greedy(learner.model()), &policy, &worlds, &eval).unwrap();
+    let (before, _) = evaluate(&EvalPolicy::Sampled(learner.model()), &policy, &worlds, &eval).unwrap();
     for _ in 0..ROUNDS {
         let chunks = actor.collect().unwrap();
         let out = learner.apply(chunks).unwrap();
@@ -51,7 +51,7 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
         let mut source = OneShot(Some(cogmap_link::Weights { version: w.version, data: w.bytes.into() }));
         assert!(actor.poll_weights(&mut source));
     }
-    let (after, _) = evaluate(&EvalPolicy::Greedy(learner.model()), &policy, &worlds, &eval).unwrap();
+    let (after, _) = evaluate(&EvalPolicy::Sampled(learner.model()), &policy, &worlds, &eval).unwrap();
     eprintln!("random {random:?}\nbefore {before:?}\nafter {after:?}");
     assert!(after.success_rate > random.success_rate + 0.1, "trained {after:?} vs random {random:?}");
     assert!(after.spl > random.spl);

@@ -22,8 +22,9 @@ use cogmap_env::service::ipc::{IpcError, serve_ipc};
 use cogmap_env::service::pool::{EnvPool, PoolConfig};
 use cogmap_learner::eval::load_houses;
 use cogmap_learner::obs::ObsSpec;
+use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_link::Reconnect;
-use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::nets::{Mapper, MapperConfig, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -54,6 +55,7 @@ fn remote_cfg(servers: Vec<EnvServerAddr>, policy: &PolicyConfig, envs: usize) -
         seed: episode_seed(SEED, ACTOR),
         policy: policy.clone(),
         obs: ObsSpec::default(),
+        predicted: None,
         reconnect: reconnect(),
         ipc_timeout: Duration::from_secs(60),
     }
@@ -160,7 +162,8 @@ fn assert_same_planes(a: &[Planes], b: &[Planes], what: &str) {
     }
 }
 
-/// Steps `local` and `remote` with the same random actions and compares everything they return.
+/// Steps in-process environments and `remote` with the same random actions and compares
+/// everything they return.
 fn compare(policy: &PolicyConfig, remote: &mut dyn EnvBatch, envs: usize, steps: usize) {
     let worlds = load_houses(Split::Train, 0, HOUSES).unwrap();
     let mut local = LocalEnvs::new(
@@ -168,6 +171,11 @@ fn compare(policy: &PolicyConfig, remote: &mut dyn EnvBatch, envs: usize, steps:
         policy.clone(),
         ObsSpec::default(),
     );
+    compare_batches(&mut local, remote, envs, steps);
+}
+
+/// Steps `local` and `remote` with the same random actions and compares everything they return.
+fn compare_batches(local: &mut dyn EnvBatch, remote: &mut dyn EnvBatch, envs: usize, steps: usize) {
     assert_same_planes(&local.observations().unwrap(), &remote.observations().unwrap(), "first observations");
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let stop = AtomicBool::new(false);
@@ -382,4 +390,94 @@ fn stop_ends_a_reconnection() {
     });
     assert_eq!(r.step(&[Action::MoveForward; 2], &stop).unwrap(), Stepped::Stopped);
     watcher.join().unwrap();
+}
+
+/// Tiny randomly initialised mapper (4 x 32 px views to an 8 x 8 map over 3.2 m) and segmenter
+/// checkpoints in `dir`.
+fn tiny_checkpoints(dir: &std::path::Path) -> PredictorPaths {
+    let paths = PredictorPaths { mapper: dir.join("mapper.safetensors"), segmenter: dir.join("segmenter.safetensors") };
+    let mapper = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
+    let device = candle_core::Device::Cpu;
+    Model::<Mapper>::new(&mapper, 1, &device).unwrap().save(&paths.mapper).unwrap();
+    Model::<Segmenter>::new(&SegmenterConfig::tiny(num_classes()), 2, &device).unwrap().save(&paths.segmenter).unwrap();
+    paths
+}
+
+fn predicted_policy() -> PolicyConfig {
+    PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) }
+}
+
+fn predicted_local(policy: &PolicyConfig, paths: &PredictorPaths, envs: usize) -> LocalEnvs {
+    let worlds = load_houses(Split::Train, 0, HOUSES).unwrap();
+    let predictor = Arc::new(Predictor::load(paths, policy, &ObsSpec::default()).unwrap());
+    LocalEnvs::predicted(
+        make_envs(&worlds, policy, &episode(), envs, ACTOR, SEED).unwrap(),
+        policy.clone(),
+        ObsSpec::default(),
+        predictor,
+    )
+}
+
+#[test]
+fn predicted_planes_are_the_same_in_process_and_on_env_servers() {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = tiny_checkpoints(dir.path());
+    let policy = predicted_policy();
+    let grpc = GrpcServer::start();
+    let ipc = IpcServer::start();
+    for server in [EnvServerAddr::Grpc(grpc.addr.clone()), EnvServerAddr::Ipc(ipc.name.clone())] {
+        let cfg = RemoteConfig { predicted: Some(paths.clone()), ..remote_cfg(vec![server.clone()], &policy, 3) };
+        let mut r = remote(cfg);
+        let first = r.observations().unwrap();
+        for planes in &first {
+            assert_eq!((planes.len(), planes[0].len(), planes[1].len()), (2, 8 * 8, 32 * 32));
+            assert!(planes.iter().flatten().all(|&v| v == 0.0 || v == 1.0), "{server}: binary planes");
+        }
+        let mut local = predicted_local(&policy, &paths, 3);
+        compare_batches(&mut local, &mut r, 3, 20);
+    }
+    // Two servers stepped on two threads predict with one shared predictor; the first server's
+    // block replays the in-process episodes.
+    let servers = vec![EnvServerAddr::Grpc(grpc.addr.clone()), EnvServerAddr::Ipc(ipc.name.clone())];
+    let mut two = remote(RemoteConfig { predicted: Some(paths.clone()), ..remote_cfg(servers, &policy, 5) });
+    let local = predicted_local(&policy, &paths, 3).observations().unwrap();
+    assert_same_planes(&local, &two.observations().unwrap()[..3], "first block");
+    let stop = AtomicBool::new(false);
+    for _ in 0..4 {
+        let Stepped::Moved(t) = two.step(&[Action::RotateLeft; 5], &stop).unwrap() else { panic!("moved") };
+        assert!(t.iter().all(|x| x.next[0].len() == 64 && x.next[1].len() == 1024));
+    }
+}
+
+#[test]
+fn an_actor_runs_on_predicted_planes() {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = tiny_checkpoints(dir.path());
+    let policy = predicted_policy();
+    let local = predicted_local(&policy, &paths, 2);
+    let mut actor = Actor::with_envs(actor_cfg(&policy, 5), Box::new(local)).unwrap();
+    for _ in 0..2 {
+        for c in actor.collect().unwrap() {
+            c.validate(&policy, 5).unwrap();
+            assert!(c.planes.iter().all(|p| p.data.iter().all(|&v| v == 0.0 || v == 1.0)));
+        }
+    }
+    assert_eq!(actor.stats().steps, 2 * 5 * 2);
+}
+
+#[test]
+fn predictor_checkpoints_are_checked_before_connecting() {
+    let dir = tempfile::tempdir().unwrap();
+    let paths = tiny_checkpoints(dir.path());
+    let policy = predicted_policy();
+    let nobody = vec![EnvServerAddr::Ipc(format!("cogmap-nobody-{}", std::process::id()))];
+    let missing = PredictorPaths { segmenter: dir.path().join("missing.safetensors"), ..paths.clone() };
+    let cfg = RemoteConfig { predicted: Some(missing), ..remote_cfg(nobody.clone(), &policy, 2) };
+    let e = RemoteEnvs::connect(cfg).unwrap_err();
+    assert!(matches!(e, ActorError::Predict(_)) && e.to_string().contains("missing.safetensors"), "{e}");
+    // The 16 px images of the tiny policy are not the mapper's 32 px views.
+    let cfg =
+        RemoteConfig { predicted: Some(paths), ..remote_cfg(nobody, &PolicyConfig::tiny(PolicyVariant::Ours), 2) };
+    let e = RemoteEnvs::connect(cfg).unwrap_err().to_string();
+    assert!(e.contains("32 x 32 views") && e.contains("16 x 16"), "{e}");
 }

@@ -1,19 +1,23 @@
 //! `cogmap actor`: drives a batch of environments on the preset's training houses (in process,
 //! or on env-servers with `--env-ipc NAME` / `--env-grpc ADDR`), runs batched policy inference
-//! and streams trajectory chunks to a learner (iceoryx2 or gRPC), following its weight broadcasts. Stops on Ctrl-C / SIGTERM (or, with `--exit-on-stdin-eof`,
-//! when its standard input closes: how `cogmap train` stops its actors).
+//! and streams trajectory chunks to a learner (iceoryx2 or gRPC), following its weight broadcasts.
+//! The policy sees ground-truth representations, or with `--mapper FILE --segmenter FILE` the
+//! predicted ones of those frozen pre-trained networks. Stops on Ctrl-C / SIGTERM (or, with
+//! `--exit-on-stdin-eof`, when its standard input closes: how `cogmap train` stops its actors).
 
 use std::io::Read;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
+use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, LocalEnvs, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
 use cogmap_env::procgen::Split;
 use cogmap_learner::eval::load_houses;
 use cogmap_learner::obs::ObsSpec;
+use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_link::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
 use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
 use cogmap_link::{ChunkSink, Reconnect, WeightSource};
@@ -62,6 +66,19 @@ pub struct ActorArgs {
     /// repeatable).
     #[arg(long, value_name = "NAME")]
     env_ipc: Vec<String>,
+    /// Act on predicted representations: the frozen mapper's checkpoint (`cogmap pretrain mapper
+    /// --out DIR` leaves it in DIR/checkpoint.safetensors); needs --segmenter.
+    #[arg(long, value_name = "FILE", requires = "segmenter")]
+    mapper: Option<PathBuf>,
+    /// The frozen segmenter's checkpoint for predicted representations; needs --mapper.
+    #[arg(long, value_name = "FILE", requires = "mapper")]
+    segmenter: Option<PathBuf>,
+}
+
+/// The frozen networks `--mapper` and `--segmenter` name (clap makes sure both or neither are
+/// given).
+pub fn predictor_paths(mapper: Option<PathBuf>, segmenter: Option<PathBuf>) -> Option<PredictorPaths> {
+    Some(PredictorPaths { mapper: mapper?, segmenter: segmenter? })
 }
 
 /// Runs `cogmap actor`.
@@ -83,6 +100,14 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         weight_seed: preset.learner.seed,
         obs: ObsSpec::default(),
     };
+    let predicted = predictor_paths(args.mapper.clone(), args.segmenter.clone());
+    let predictor = match &predicted {
+        Some(paths) => Some(Arc::new(
+            Predictor::load(paths, &policy, &cfg.obs).context("loading the predicted representations' networks")?,
+        )),
+        None => None,
+    };
+    let representation = if predictor.is_some() { "predicted" } else { "ground_truth" };
     let servers: Vec<EnvServerAddr> = args
         .env_grpc
         .iter()
@@ -93,23 +118,31 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         let worlds = load_houses(Split::Train, 0, houses).context("generating the training houses")?;
         let envs =
             make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
-        Actor::new(cfg, envs).context("building the actor")?
+        match predictor {
+            Some(p) => Actor::with_envs(cfg.clone(), Box::new(LocalEnvs::predicted(envs, policy, cfg.obs, p))),
+            None => Actor::new(cfg, envs),
+        }
+        .context("building the actor")?
     } else {
-        let remote = RemoteEnvs::connect(RemoteConfig {
-            servers,
-            envs,
-            houses,
-            episode: preset.episode.clone(),
-            seed: episode_seed(args.seed, args.id),
-            policy,
-            obs: cfg.obs,
-            reconnect: Reconnect {
-                min_delay: Duration::from_millis(50),
-                max_delay: Duration::from_secs(2),
-                give_up_after: Duration::from_secs(30),
+        let remote = RemoteEnvs::connect_with(
+            RemoteConfig {
+                servers,
+                envs,
+                houses,
+                episode: preset.episode.clone(),
+                seed: episode_seed(args.seed, args.id),
+                policy,
+                obs: cfg.obs,
+                predicted,
+                reconnect: Reconnect {
+                    min_delay: Duration::from_millis(50),
+                    max_delay: Duration::from_secs(2),
+                    give_up_after: Duration::from_secs(30),
+                },
+                ipc_timeout: Duration::from_secs(120),
             },
-            ipc_timeout: Duration::from_secs(120),
-        })
+            predictor,
+        )
         .context("creating the environments on the env-servers")?;
         Actor::with_envs(cfg, Box::new(remote)).context("building the actor")?
     };
@@ -165,7 +198,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         _ => bail!("give exactly one of --ipc NAME and --grpc ADDR"),
     };
     let env_source = actor.env_source();
-    tracing::info!(id = args.id, incarnation, houses, envs = %env_source, "actor running");
+    tracing::info!(id = args.id, incarnation, houses, envs = %env_source, representation, "actor running");
     let stats = actor.run(sink.as_mut(), weights.as_mut(), &stop, args.max_rounds, &reconnect).context("actor loop")?;
     tracing::info!(?stats, "actor stopped");
     println!(
@@ -175,6 +208,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             "successes": stats.successes, "chunks_sent": stats.chunks_sent, "chunks_lost": stats.chunks_lost,
             "weight_updates": stats.weight_updates, "weight_version": actor.weight_version(),
             "envs": env_source, "env_restarts": stats.env_restarts, "steps_discarded": stats.steps_discarded,
+            "representation": representation,
         })
     );
     Ok(())

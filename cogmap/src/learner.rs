@@ -1,8 +1,9 @@
 //! `cogmap learner`: serves the chunk channel and the weight broadcast (iceoryx2 or gRPC), applies
 //! A3C (or V-trace-corrected) updates as chunks arrive, broadcasts weights, checkpoints every T
 //! seconds and at shutdown (Ctrl-C / SIGTERM), evaluates the greedy policy on validation houses in
-//! the background every S seconds (`eval.jsonl`), and writes metrics (JSONL, CSV, TensorBoard, a
-//! Prometheus endpoint with `--metrics-addr`) and a console progress line.
+//! the background every S seconds (`eval.jsonl`; on the predicted representations of the frozen
+//! networks of `--mapper FILE --segmenter FILE` if given), and writes metrics (JSONL, CSV,
+//! TensorBoard, a Prometheus endpoint with `--metrics-addr`) and a console progress line.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -13,6 +14,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use cogmap_env::procgen::Split;
 use cogmap_learner::metrics::unix_time;
+use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{
     ApplyOutcome, CheckpointDir, CsvWriter, EvalJob, Evaluator, EvaluatorConfig, EventWriter, JsonlWriter, Learner,
     Metrics, PrometheusServer, VtraceConfig,
@@ -81,12 +83,24 @@ pub struct LearnerArgs {
     /// V-trace's c-bar (truncation of the trace-cutting weights).
     #[arg(long, default_value_t = 1.0, requires = "vtrace")]
     vtrace_c_bar: f32,
+    /// Evaluate on predicted representations: the frozen mapper's checkpoint (as the actors'
+    /// --mapper); needs --segmenter.
+    #[arg(long, value_name = "FILE", requires = "segmenter")]
+    mapper: Option<PathBuf>,
+    /// The frozen segmenter's checkpoint for predicted representations; needs --mapper.
+    #[arg(long, value_name = "FILE", requires = "mapper")]
+    segmenter: Option<PathBuf>,
 }
 
 impl LearnerArgs {
     /// The V-trace setting these arguments ask for.
     fn vtrace_config(&self) -> Option<VtraceConfig> {
         self.vtrace.then_some(VtraceConfig { rho_bar: self.vtrace_rho_bar, c_bar: self.vtrace_c_bar })
+    }
+
+    /// The frozen networks of predicted representations, if the evaluation uses them.
+    fn predicted(&self) -> Option<PredictorPaths> {
+        crate::actor::predictor_paths(self.mapper.clone(), self.segmenter.clone())
     }
 
     /// Seconds between periodic evaluations (0: off).
@@ -214,7 +228,11 @@ fn start_evaluator(args: &LearnerArgs, preset: &Preset, learner: &Learner) -> Re
         split: Split::Val,
         first_house: 0,
         houses: args.eval_houses,
-        eval: cogmap_learner::EvalConfig { episodes_per_house: args.eval_episodes, ..preset.eval.clone() },
+        eval: cogmap_learner::EvalConfig {
+            episodes_per_house: args.eval_episodes,
+            predicted: args.predicted().or_else(|| preset.eval.predicted.clone()),
+            ..preset.eval.clone()
+        },
         policy: learner.config().policy.clone(),
     };
     Ok(Some(Evaluator::spawn(cfg).context("starting the periodic evaluation")?))
@@ -243,6 +261,14 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
         Some(addr) => Some(PrometheusServer::bind(addr).context("--metrics-addr")?),
         None => None,
     };
+    if let Some(paths) = args.predicted() {
+        // Checked here so that a bad file stops the start, not the background evaluation later.
+        Predictor::load(&paths, &learner.config().policy, &preset.eval.obs)
+            .context("loading the predicted representations' networks")?;
+        if args.eval_every(&preset) <= 0.0 {
+            tracing::warn!("--mapper/--segmenter only shape the evaluation, which is off");
+        }
+    }
     let mut evaluator = start_evaluator(&args, &preset, &learner)?;
     let eval_every = args.eval_every(&preset);
 
@@ -482,6 +508,35 @@ mod tests {
         assert!(bad.validate(&preset).is_err());
         let bad = learner_args(&["--ipc", "x", "--out", "o", "--eval-houses", "0"]);
         assert!(bad.validate(&preset).is_err());
+    }
+
+    #[test]
+    fn predicted_representation_flags_come_in_pairs_and_name_missing_files() {
+        let base = ["learner", "--ipc", "x", "--out", "o"];
+        for lone in [["--mapper", "m"], ["--segmenter", "s"]] {
+            assert!(Cli::<LearnerArgs>::try_parse_from(base.iter().chain(&lone)).is_err(), "{lone:?} alone");
+            let actor = ["actor", "--ipc", "x", "--id", "0"];
+            assert!(Cli::<crate::actor::ActorArgs>::try_parse_from(actor.iter().chain(&lone)).is_err(), "{lone:?}");
+        }
+        assert_eq!(learner_args(&base[1..]).predicted(), None);
+        let a = learner_args(&["--ipc", "x", "--out", "o", "--mapper", "m.st", "--segmenter", "s.st"]);
+        assert_eq!(a.predicted(), Some(PredictorPaths { mapper: "m.st".into(), segmenter: "s.st".into() }));
+
+        let dir = tempfile::tempdir().unwrap();
+        let (out, absent) = (dir.path().join("run"), dir.path().join("absent-mapper.safetensors"));
+        let (out, absent) = (out.display().to_string(), absent.display().to_string());
+        let name = format!("cogmap-learner-predicted-{}", std::process::id());
+        let flags = ["--preset", "tiny", "--mapper", &absent, "--segmenter", &absent];
+        let args = learner_args(&[&["--ipc", &name, "--out", &out][..], &flags].concat());
+        let e = format!("{:#}", run_learner_until(args, &AtomicBool::new(false)).unwrap_err());
+        assert!(e.contains("mapper") && e.contains("absent-mapper.safetensors"), "{e}");
+        let actor = Cli::<crate::actor::ActorArgs>::try_parse_from(
+            [&["actor", "--ipc", &name, "--id", "0"][..], &flags].concat(),
+        )
+        .unwrap()
+        .args;
+        let e = format!("{:#}", crate::actor::run_actor(actor).unwrap_err());
+        assert!(e.contains("mapper") && e.contains("absent-mapper.safetensors"), "{e}");
     }
 
     #[test]

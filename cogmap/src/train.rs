@@ -189,7 +189,10 @@ struct Summary {
     actors: usize,
     train_houses: u64,
     test_houses: u64,
+    /// The trained policy, greedy (arg-max actions).
     trained: PolicySummary,
+    /// The trained policy sampling its actions from its softmax, as it acts in training.
+    trained_sampled: PolicySummary,
     random: PolicySummary,
     total_frames: u64,
     total_updates: u64,
@@ -420,6 +423,8 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let worlds = load_houses(Split::Test, 0, preset.test_houses).context("generating the test houses")?;
     let (greedy, _) =
         evaluate(&EvalPolicy::Greedy(trained.model()), &policy, &worlds, &preset.eval).context("evaluating")?;
+    let (sampled, _) =
+        evaluate(&EvalPolicy::Sampled(trained.model()), &policy, &worlds, &preset.eval).context("evaluating")?;
     let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &preset.eval).context("evaluating")?;
     let summary = Summary {
         preset: preset.name.into(),
@@ -429,6 +434,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         train_houses: preset.train_houses,
         test_houses: preset.test_houses,
         trained: (&greedy).into(),
+        trained_sampled: (&sampled).into(),
         random: (&random).into(),
         total_frames: counters.frames,
         total_updates: counters.updates,

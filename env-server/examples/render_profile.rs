@@ -4,7 +4,8 @@
 //! `cargo run --release -p cogmap-env --example render_profile -- [frames] [simd] [check]`
 //! renders `frames` (default 2000) views with the fastest kernels (`best`), or `scalar`, `sse2` or `avx2`;
 //! with `check` it then renders the 4096 poses once more and prints a hash of every byte, so that
-//! builds can be compared.
+//! builds can be compared. Besides frames per wall-clock second it prints frames per second of the
+//! thread's CPU time, which a loaded machine disturbs less.
 
 use std::sync::Arc;
 
@@ -47,13 +48,18 @@ fn main() -> Result<(), String> {
         })
         .collect();
     let mut frame = Frame::new(camera.width, camera.height);
-    let t = std::time::Instant::now();
+    let (t, cpu) = (std::time::Instant::now(), cpu_secs());
     for k in 0..frames {
         let (h, pose) = poses[k % poses.len()];
         renderers[h].render(pose, &mut frame);
     }
     let secs = t.elapsed().as_secs_f64();
-    println!("{frames} frames ({:?}) in {secs:.3} s: {:.0} frames/s", renderers[0].simd(), frames as f64 / secs);
+    print!("{frames} frames ({:?}) in {secs:.3} s: {:.0} frames/s", renderers[0].simd(), frames as f64 / secs);
+    // on a shared machine the thread's CPU time is a steadier measure than the wall clock
+    match (cpu, cpu_secs()) {
+        (Some(a), Some(b)) if b > a => println!(", {:.0} frames per CPU second", frames as f64 / (b - a)),
+        _ => println!(),
+    }
     if check {
         let mut sum = 0xcbf2_9ce4_8422_2325u64;
         let mut mix = |bytes: &[u8]| {
@@ -72,4 +78,11 @@ fn main() -> Result<(), String> {
         println!("hash of {} frames: {sum:#018x}", poses.len());
     }
     Ok(())
+}
+
+/// The CPU time this thread has run, in seconds (Linux `schedstat`; `None` elsewhere).
+fn cpu_secs() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: u64 = stat.split_whitespace().next()?.parse().ok()?;
+    Some(ns as f64 * 1e-9)
 }

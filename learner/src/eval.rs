@@ -1,5 +1,6 @@
 //! Evaluation on held-out houses (thesis Tables 3-1 and 3-2): the greedy policy (arg-max of the
-//! logits) on ground-truth representations, or a uniform random policy, or the oracle (for
+//! logits) on ground-truth representations or on the predicted ones of the frozen mapper and
+//! segmenter ([`crate::predicted`]), or a uniform random policy, or the oracle (for
 //! reference), over seeded episodes; reports the success rate within 1 to 5 times the minimal
 //! steps, SPL (Anderson et al. 2018) and the average episode length.
 //!
@@ -20,6 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::obs::{ObsError, ObsSpec, batch_input, ground_truth};
+use crate::predicted::{PredictError, Predictor, PredictorPaths};
 
 /// The multiples of the minimal steps the success rates are reported for.
 pub const MS_MULTIPLES: [u32; 5] = [1, 2, 3, 4, 5];
@@ -40,6 +42,10 @@ pub struct EvalConfig {
     pub obs: ObsSpec,
     /// The goal rule.
     pub goal: GoalKind,
+    /// The greedy policy sees the predicted representations of these frozen networks instead of
+    /// the ground truth (`None`: ground truth).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predicted: Option<PredictorPaths>,
 }
 
 impl Default for EvalConfig {
@@ -51,18 +57,37 @@ impl Default for EvalConfig {
             seed: 0,
             obs: ObsSpec::default(),
             goal: GoalKind::BestViews,
+            predicted: None,
         }
     }
 }
 
 /// Which policy acts.
 pub enum EvalPolicy<'a> {
-    /// The arg-max action of the network on ground-truth representations.
+    /// The arg-max action of the network on ground-truth representations, or on predicted ones
+    /// when [`EvalConfig::predicted`] names the networks.
     Greedy(&'a Model<Policy>),
+    /// An action drawn from the network's softmax (one seeded stream per episode), on the same
+    /// representations as [`EvalPolicy::Greedy`]: how A3C's policies act while training. A
+    /// memoryless greedy policy repeats itself wherever it errs twice in a row; sampling does not.
+    Sampled(&'a Model<Policy>),
     /// A uniformly random action at every step.
     Random,
     /// The first optimal action of the exact oracle (the upper bound).
     Oracle,
+}
+
+/// An index drawn from the probabilities `row` (the last one if rounding leaves `u` above the sum).
+fn draw(row: &[f32], rng: &mut ChaCha8Rng) -> u32 {
+    let u: f32 = rng.random();
+    let mut acc = 0.0;
+    for (a, &p) in row.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return a as u32;
+        }
+    }
+    row.len().saturating_sub(1) as u32
 }
 
 /// One evaluated episode.
@@ -140,6 +165,9 @@ pub enum EvalError {
     /// An observation could not be built.
     #[error(transparent)]
     Obs(#[from] ObsError),
+    /// The predicted representations could not be made (or their networks loaded).
+    #[error(transparent)]
+    Predict(#[from] PredictError),
     /// The policy's forward pass failed.
     #[error("evaluation: tensor operation failed: {0}")]
     Candle(#[from] candle_core::Error),
@@ -159,12 +187,32 @@ fn mix(mut x: u64) -> u64 {
 }
 
 /// Runs `cfg.episodes_per_house` episodes of `policy` in each world (all episodes of a house step
-/// together, so the network sees one batch per step); `policy_cfg` shapes the observations.
+/// together, so the network sees one batch per step); `policy_cfg` shapes the observations. With
+/// [`EvalConfig::predicted`], the greedy policy's planes are predicted by those networks (loaded
+/// here, once per call).
 pub fn evaluate(
     policy: &EvalPolicy<'_>,
     policy_cfg: &PolicyConfig,
     worlds: &[Arc<World>],
     cfg: &EvalConfig,
+) -> Result<(EvalReport, Vec<EpisodeRecord>), EvalError> {
+    let predictor = match (policy, &cfg.predicted) {
+        (EvalPolicy::Greedy(_) | EvalPolicy::Sampled(_), Some(paths)) => {
+            Some(Predictor::load(paths, policy_cfg, &cfg.obs)?)
+        }
+        _ => None,
+    };
+    evaluate_with(policy, policy_cfg, worlds, cfg, predictor.as_ref())
+}
+
+/// [`evaluate`] with the greedy policy's planes predicted by `predictor` if there is one (ground
+/// truth otherwise; [`EvalConfig::predicted`] is not read).
+pub fn evaluate_with(
+    policy: &EvalPolicy<'_>,
+    policy_cfg: &PolicyConfig,
+    worlds: &[Arc<World>],
+    cfg: &EvalConfig,
+    predictor: Option<&Predictor>,
 ) -> Result<(EvalReport, Vec<EpisodeRecord>), EvalError> {
     let camera = Camera { width: policy_cfg.image_size, height: policy_cfg.image_size, ..Camera::default() };
     let episode = EpisodeConfig {
@@ -185,14 +233,23 @@ pub fn evaluate(
         let mut active: Vec<usize> = (0..envs.len()).collect();
         while !active.is_empty() {
             let actions: Vec<Action> = match policy {
-                EvalPolicy::Greedy(model) => {
-                    let obs = active
-                        .iter()
-                        .map(|&i| ground_truth(&envs[i], policy_cfg, &cfg.obs))
-                        .collect::<Result<Vec<_>, _>>()?;
+                EvalPolicy::Greedy(model) | EvalPolicy::Sampled(model) => {
+                    let obs = match predictor {
+                        Some(p) => p.predict_envs(active.iter().map(|&i| &envs[i]))?,
+                        None => active.iter().map(|&i| ground_truth(&envs[i], policy_cfg, &cfg.obs)).collect::<Result<
+                            Vec<_>,
+                            _,
+                        >>(
+                        )?,
+                    };
                     let out = model.net.forward(&batch_input(policy_cfg, &obs, &device)?)?;
-                    let best = out.logits.argmax(1)?.to_vec1::<u32>()?;
-                    best.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect()
+                    let picked: Vec<u32> = if matches!(policy, EvalPolicy::Sampled(_)) {
+                        let probs = candle_nn::ops::softmax(&out.logits, 1)?.to_vec2::<f32>()?;
+                        active.iter().zip(&probs).map(|(&i, row)| draw(row, &mut rngs[i])).collect()
+                    } else {
+                        out.logits.argmax(1)?.to_vec1::<u32>()?
+                    };
+                    picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect()
                 }
                 EvalPolicy::Random => {
                     active.iter().map(|&i| Action::ALL[rngs[i].random_range(0..Action::ALL.len())]).collect()
@@ -285,5 +342,47 @@ mod tests {
         assert_eq!((r.episodes, recs.len()), (3, 3));
         assert!(recs.iter().all(|x| x.length <= 60 && (x.success || x.length == 60)));
         assert_eq!(evaluate(&EvalPolicy::Greedy(&model), &pc, &worlds, &ec).unwrap().0, r);
+        // Sampling is seeded: the same report twice, and the same starts as the greedy policy.
+        let (s, srecs) = evaluate(&EvalPolicy::Sampled(&model), &pc, &worlds, &ec).unwrap();
+        assert_eq!(evaluate(&EvalPolicy::Sampled(&model), &pc, &worlds, &ec).unwrap().0, s);
+        assert!(srecs.iter().zip(&recs).all(|(a, b)| a.min_steps == b.min_steps));
+    }
+
+    #[test]
+    fn draw_follows_the_probabilities() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut counts = [0usize; 3];
+        for _ in 0..3000 {
+            counts[draw(&[0.2, 0.0, 0.8], &mut rng) as usize] += 1;
+        }
+        assert_eq!(counts[1], 0);
+        assert!((450..750).contains(&counts[0]), "{counts:?}");
+        assert_eq!(draw(&[0.0, 0.0], &mut rng), 1, "rounding falls on the last index");
+    }
+
+    #[test]
+    fn the_greedy_policy_runs_on_predicted_representations() {
+        let dir = tempfile::tempdir().unwrap();
+        let paths = crate::predicted::tiny_checkpoints(dir.path());
+        let worlds = load_houses(Split::Val, 1, 1).unwrap();
+        let pc = PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) };
+        let ec = EvalConfig { predicted: Some(paths.clone()), ..cfg().1 };
+        let model = Model::<Policy>::new(&pc, 4, &Device::Cpu).unwrap();
+        let (r, recs) = evaluate(&EvalPolicy::Greedy(&model), &pc, &worlds, &ec).unwrap();
+        assert_eq!((r.episodes, recs.len()), (3, 3));
+        assert!(recs.iter().all(|x| x.length <= 60 && (x.success || x.length == 60)));
+        let p = Predictor::load(&paths, &pc, &ec.obs).unwrap();
+        let ground = EvalConfig { predicted: None, ..ec.clone() };
+        assert_eq!(evaluate_with(&EvalPolicy::Greedy(&model), &pc, &worlds, &ground, Some(&p)).unwrap().0, r);
+        let missing = EvalConfig {
+            predicted: Some(PredictorPaths { mapper: dir.path().join("absent.safetensors"), ..paths }),
+            ..ec
+        };
+        let e = evaluate(&EvalPolicy::Greedy(&model), &pc, &worlds, &missing).unwrap_err();
+        assert!(matches!(e, EvalError::Predict(_)) && e.to_string().contains("absent.safetensors"), "{e}");
+        // The random policy observes nothing, so it needs no networks.
+        assert!(evaluate(&EvalPolicy::Random, &pc, &worlds, &missing).is_ok());
+        let json = serde_json::to_value(EvalConfig::default()).unwrap();
+        assert!(json.get("predicted").is_none(), "ground-truth configurations serialise as before");
     }
 }

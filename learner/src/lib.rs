@@ -1,8 +1,9 @@
 //! cogmap's A3C learner as a transport-free library: trajectory chunks and their binary encoding,
 //! V-trace, the learner that validates, deduplicates and applies chunks with RMSProp, resumable
-//! checkpoints, metrics (JSONL/CSV, TensorBoard, a Prometheus endpoint) and greedy-policy
-//! evaluation (also periodically, in the background, while training). The gRPC and
-//! iceoryx2 adapters live in other crates and call this one.
+//! checkpoints, metrics (JSONL/CSV, TensorBoard, a Prometheus endpoint), the predicted
+//! representations of the frozen mapper and segmenter, and greedy-policy evaluation on ground-truth
+//! or predicted representations (also periodically, in the background, while training). The gRPC
+//! and iceoryx2 adapters live in other crates and call this one.
 
 pub mod checkpoint;
 pub mod chunk;
@@ -12,14 +13,16 @@ mod hash;
 pub mod learner;
 pub mod metrics;
 pub mod obs;
+pub mod predicted;
 pub mod prometheus;
 pub mod vtrace;
 
 pub use checkpoint::{CheckpointDir, Resumed};
 pub use chunk::{Chunk, ChunkBatch, ChunkBuilder, ChunkError, ChunkHeader, EpisodeSummary, Plane};
-pub use eval::{EvalConfig, EvalPolicy, EvalReport, evaluate};
+pub use eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, evaluate_with};
 pub use evaluator::{EvalJob, EvalPoint, Evaluator, EvaluatorConfig};
 pub use learner::{ApplyOutcome, Counters, Learner, LearnerConfig, LearnerError, PolicyReplica, WeightsSnapshot};
 pub use metrics::{CsvWriter, EventWriter, JsonlWriter, Metrics, MetricsSnapshot};
+pub use predicted::{PredictError, Predictor, PredictorPaths};
 pub use prometheus::PrometheusServer;
 pub use vtrace::{VtraceConfig, vtrace};

@@ -1,6 +1,7 @@
 //! Observations as the policy sees them: the ground-truth representation of an environment's
 //! current state as the policy's named input planes, and the batching of such planes into a
-//! [`PolicyInput`]. The actor and the evaluation both build their observations here.
+//! [`PolicyInput`]. The actor and the evaluation both build their observations here (or, on
+//! predicted representations, in [`crate::predicted`]).
 //!
 //! Ground truth per variant (planes in [`PolicyConfig::inputs`] order, each C x S x S f32):
 //! - `Ours`: `map` = the egocentric free-space map ([`free_space_map`], `map_size` cells over

@@ -468,12 +468,12 @@ impl Renderer {
             s.fit(w, h, self.boxes.len());
             match self.kernels {
                 Kernels::Scalar(l) => {
-                    self.columns::<_, true>(l, pose, s);
+                    self.columns_any::<_, true>(l, pose, s);
                     shade::write_frame(s, w, h, frame);
                 }
                 #[cfg(target_arch = "x86_64")]
                 Kernels::Sse2(l) => {
-                    self.columns::<_, true>(l, pose, s);
+                    self.columns_any::<_, true>(l, pose, s);
                     shade::write_frame(s, w, h, frame);
                 }
                 #[cfg(target_arch = "x86_64")]
@@ -486,8 +486,13 @@ impl Renderer {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn render_avx2(&self, l: Avx2, pose: Pose, s: &mut Scratch, frame: &mut Frame) {
-        self.columns::<_, true>(l, pose, s);
-        shade::write_frame_avx2(s, self.camera.width, self.camera.height, frame);
+        self.columns_any::<_, true>(l, pose, s);
+        let (w, h) = (self.camera.width, self.camera.height);
+        if (w, h) == (64, 64) && s.stride == 64 {
+            shade::write_frame_avx2::<64, 64>(s, w, h, frame);
+        } else {
+            shade::write_frame_avx2::<0, 0>(s, w, h, frame);
+        }
     }
 
     /// Renders only the class ids of one view (`width * height` bytes, row-major).
@@ -505,9 +510,9 @@ impl Renderer {
             let s = &mut *s.borrow_mut();
             s.fit(w, h, self.boxes.len());
             match self.kernels {
-                Kernels::Scalar(l) => self.columns::<_, false>(l, pose, s),
+                Kernels::Scalar(l) => self.columns_any::<_, false>(l, pose, s),
                 #[cfg(target_arch = "x86_64")]
-                Kernels::Sse2(l) => self.columns::<_, false>(l, pose, s),
+                Kernels::Sse2(l) => self.columns_any::<_, false>(l, pose, s),
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: the token proves that this CPU has AVX2
                 Kernels::Avx2(l) => unsafe { self.semantic_avx2(l, pose, s) },
@@ -519,7 +524,7 @@ impl Renderer {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn semantic_avx2(&self, l: Avx2, pose: Pose, s: &mut Scratch) {
-        self.columns::<_, false>(l, pose, s);
+        self.columns_any::<_, false>(l, pose, s);
     }
 
     /// The number of pixels of a class in one view (the size of an attention mask). Only box
@@ -558,7 +563,7 @@ impl Renderer {
                 continue;
             }
             let (depth, key) = (&mut s.depth[..h + PAD], &mut s.key[..]);
-            self.fill_rows(l, crossings, depth, key);
+            self.fill_rows(l, h, crossings, depth, key);
             n += key[..h]
                 .iter()
                 .filter(|&&key| key < KEY_CEILING && self.boxes[(key >> 2) as usize].class == class)
@@ -575,10 +580,12 @@ impl Renderer {
         }
     }
 
-    /// Traces and shades every column into the scratch frame (colour too if `RGB`).
+    /// Traces and shades every column into the scratch frame (colour too if `RGB`); `H` is the
+    /// camera height, or 0 for any height (a known height lets the compiler unroll the per-row
+    /// loops and drop their bounds checks).
     #[inline(always)]
-    fn columns<L: Lanes, const RGB: bool>(&self, l: L, pose: Pose, s: &mut Scratch) {
-        let (w, h) = (self.camera.width, self.camera.height);
+    fn columns<L: Lanes, const RGB: bool, const H: usize>(&self, l: L, pose: Pose, s: &mut Scratch) {
+        let (w, h) = (self.camera.width, if H == 0 { self.camera.height } else { H });
         let tex = shade::textures();
         self.trace(pose, s);
         for c in 0..w {
@@ -587,9 +594,20 @@ impl Renderer {
             let crossings = &crossings[a as usize..b as usize];
             let o = c * *stride;
             let (depth, pix) = (&mut depth[o..o + h + PAD], &mut pix[o..o + h + PAD]);
-            self.fill_rows(l, crossings, depth, key);
+            let (key, rooms, ends) = (&mut key[..h + PAD], &mut rooms[..h + PAD], &mut ends[..h.div_ceil(64)]);
+            self.fill_rows(l, h, crossings, depth, key);
             shade::run_ends(l, key, h, ends);
-            self.shade_column::<L, RGB>(l, pose, dir, tex, key, ends, depth, rooms, pix);
+            self.shade_column::<L, RGB>(l, h, pose, dir, tex, key, ends, depth, rooms, pix);
+        }
+    }
+
+    /// `columns` for this camera, specialised for the common 64-row height.
+    #[inline(always)]
+    fn columns_any<L: Lanes, const RGB: bool>(&self, l: L, pose: Pose, s: &mut Scratch) {
+        if self.camera.height == 64 {
+            self.columns::<L, RGB, 64>(l, pose, s);
+        } else {
+            self.columns::<L, RGB, 0>(l, pose, s);
         }
     }
 
@@ -721,17 +739,8 @@ impl Renderer {
                 continue;
             }
             *seen = column;
-            let fp = &it.fp;
-            let tx0 = (fp[0] - pose.x) * inv[0];
-            let tx1 = (fp[2] - pose.x) * inv[0];
-            let ty0 = (fp[1] - pose.y) * inv[1];
-            let ty1 = (fp[3] - pose.y) * inv[1];
-            let (txn, txf) = if tx0 < tx1 { (tx0, tx1) } else { (tx1, tx0) };
-            let (tyn, tyf) = if ty0 < ty1 { (ty0, ty1) } else { (ty1, ty0) };
-            // NaN (a zero direction component on the slab boundary) never wins a max/min
-            let (t_in, face) = if txn > tyn { (txn, FACE_X) } else { (tyn, FACE_Y) };
-            let t_out = txf.min(tyf);
-            if t_out <= NEAR.max(t_in) || t_in >= *t_wall {
+            let (t_in, t_out, near, face) = slab(&it.fp, pose, inv);
+            if t_out <= near || t_in >= *t_wall {
                 continue;
             }
             if t_in > NEAR && it.full {
@@ -744,8 +753,7 @@ impl Renderer {
     /// Depth-tests the collected boxes against floor and ceiling, row by row (`depth` and `keys`
     /// hold one column's rows, and `PAD` more).
     #[inline(always)]
-    fn fill_rows<L: Lanes>(&self, l: L, crossings: &[Crossing], depth: &mut [f32], keys: &mut [u32]) {
-        let h = self.camera.height;
+    fn fill_rows<L: Lanes>(&self, l: L, h: usize, crossings: &[Crossing], depth: &mut [f32], keys: &mut [u32]) {
         let eye = self.camera.eye_height;
         let f = self.focal;
         let half = h as f32 / 2.0 - 0.5;
@@ -787,6 +795,44 @@ impl Renderer {
                 }
             }
         }
+    }
+}
+
+/// Where a ray from `pose` with inverse direction `inv` enters and leaves a footprint `fp` (min
+/// x, min y, max x, max y): entry depth, exit depth, `NEAR.max(entry)`, and the entry face.
+#[inline(always)]
+fn slab(fp: &[f32; 4], pose: Pose, inv: [f32; 2]) -> (f32, f32, f32, u32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is part of the x86-64 baseline. Each step is the scalar one below in
+        // vector form: `min_ps(a, b)` is `if a < b { a } else { b }` and `max_ps(a, b)` is
+        // `if a > b { a } else { b }`, so NaN picks the same operand as the scalar code.
+        unsafe {
+            let o = _mm_setr_ps(pose.x, pose.y, pose.x, pose.y);
+            let iv = _mm_setr_ps(inv[0], inv[1], inv[0], inv[1]);
+            let t = _mm_mul_ps(_mm_sub_ps(_mm_loadu_ps(fp.as_ptr()), o), iv);
+            let hi = _mm_movehl_ps(t, t);
+            let (n, f) = (_mm_min_ps(t, hi), _mm_max_ps(hi, t));
+            let (txn, tyn) = (_mm_cvtss_f32(n), _mm_cvtss_f32(_mm_shuffle_ps::<1>(n, n)));
+            let (txf, tyf) = (_mm_cvtss_f32(f), _mm_cvtss_f32(_mm_shuffle_ps::<1>(f, f)));
+            let t_in = _mm_max_ss(n, _mm_shuffle_ps::<1>(n, n));
+            let near = _mm_cvtss_f32(_mm_max_ss(t_in, _mm_set_ss(NEAR)));
+            let face = if txn > tyn { FACE_X } else { FACE_Y };
+            (_mm_cvtss_f32(t_in), txf.min(tyf), near, face)
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let tx0 = (fp[0] - pose.x) * inv[0];
+        let tx1 = (fp[2] - pose.x) * inv[0];
+        let ty0 = (fp[1] - pose.y) * inv[1];
+        let ty1 = (fp[3] - pose.y) * inv[1];
+        let (txn, txf) = if tx0 < tx1 { (tx0, tx1) } else { (tx1, tx0) };
+        let (tyn, tyf) = if ty0 < ty1 { (ty0, ty1) } else { (ty1, ty0) };
+        // NaN (a zero direction component on the slab boundary) never wins a max/min
+        let (t_in, face) = if txn > tyn { (txn, FACE_X) } else { (tyn, FACE_Y) };
+        (t_in, txf.min(tyf), NEAR.max(t_in), face)
     }
 }
 

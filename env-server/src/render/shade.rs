@@ -175,30 +175,21 @@ fn next_end(ends: &[u64], r: usize) -> usize {
     word * 64 + bits.trailing_zeros() as usize
 }
 
-/// Writes the vector of pixels of rows `i..i + L::N`, only in rows `a..b`.
+/// Writes the vector of pixels of rows `i..i + L::N`. Runs are shaded top to bottom from their
+/// first row, so the rows a vector writes past its run belong to a later run (or to the next
+/// column, or the padding), which overwrites them.
 #[inline(always)]
-fn put<L: Lanes>(l: L, pix: &mut [u32], i: usize, a: usize, b: usize, v: L::I) {
-    let out = &mut pix[i..i + L::N];
-    if i >= a && i + L::N <= b {
-        l.store_i(out, v);
-    } else {
-        l.blend_i(out, super::row_mask(l, i, a, b), v);
-    }
+fn put<L: Lanes>(l: L, pix: &mut [u32], i: usize, v: L::I) {
+    l.store_i(&mut pix[i..i + L::N], v);
 }
 
-/// The first row of the aligned vector of rows that holds row `a`.
-#[inline(always)]
-fn first<L: Lanes>(a: usize) -> usize {
-    a / L::N * L::N
-}
-
-/// Sets rows `a..b` to one pixel.
+/// Sets rows `a..b` to one pixel (and up to `L::N - 1` rows after them, see `put`).
 #[inline(always)]
 fn fill<L: Lanes>(l: L, pix: &mut [u32], a: usize, b: usize, p: u32) {
     let v = l.splat_i(p);
-    let mut i = first::<L>(a);
+    let mut i = a;
     while i < b {
-        put(l, pix, i, a, b, v);
+        put(l, pix, i, v);
         i += L::N;
     }
 }
@@ -212,6 +203,7 @@ impl Renderer {
     pub(super) fn shade_column<L: Lanes, const RGB: bool>(
         &self,
         l: L,
+        h: usize,
         pose: Pose,
         dir: [f32; 2],
         tex: &Textures,
@@ -221,7 +213,6 @@ impl Renderer {
         rooms: &mut [u32],
         pix: &mut [u32],
     ) {
-        let h = self.camera.height;
         let mut r = 0;
         while r < h {
             let key = keys[r];
@@ -233,6 +224,21 @@ impl Renderer {
             }
             r = end;
         }
+    }
+
+    /// `Scene::room_index` (`NO_ROOM` outside the grid), without its conversions to `usize`: a
+    /// saturating `i32` truncation gives the same cells for the same points.
+    #[inline(always)]
+    fn room_at(&self, x: f32, y: f32) -> usize {
+        let scene = &*self.scene;
+        if x < 0.0 || y < 0.0 {
+            return usize::from(NO_ROOM);
+        }
+        let (gx, gy) = ((x * (1.0 / ROOM_CELL)) as i32 as usize, (y * (1.0 / ROOM_CELL)) as i32 as usize);
+        if gx >= scene.room_nx || gy >= scene.room_ny {
+            return usize::from(NO_ROOM);
+        }
+        usize::from(self.room_grid.get(gy * scene.room_nx + gx).copied().unwrap_or(NO_ROOM))
     }
 
     /// Rows `r..end` of floor (or ceiling): the room under each decides class and paint.
@@ -259,7 +265,9 @@ impl Renderer {
         let outside = l.splat_i((self.room_grid.len() - PAD) as u32);
         let no_room = l.splat_i(u32::from(NO_ROOM));
         let ceiling = l.splat_i(u32::from(CLASS_CEILING) << 24);
-        let mut i = first::<L>(r);
+        // `rooms` is read back a whole aligned vector at a time (`run_end`): stored the same way,
+        // the loads are forwarded from the stores
+        let mut i = if floor { r / L::N * L::N } else { r };
         while i < end {
             // `Scene::room_index` of the points under the rows
             let t = l.load(&self.plane_depth[i..i + L::N]);
@@ -275,7 +283,7 @@ impl Renderer {
                 l.store_i(&mut rooms[i..i + L::N], room);
             } else {
                 let p = if RGB { l.load_i(&self.ceiling_pix[i..i + L::N]) } else { ceiling };
-                put(l, pix, i, r, end, l.select_i(l.eq_i(room, no_room), l.splat_i(0), p));
+                put(l, pix, i, l.select_i(l.eq_i(room, no_room), l.splat_i(0), p));
             }
             i += L::N;
         }
@@ -329,8 +337,8 @@ impl Renderer {
         let paint = if b.room_faced {
             // a wall takes the paint of the room its face looks into
             let back = 0.06;
-            let room = self.scene.room_index(px - back * dir[0], py - back * dir[1]);
-            self.wall_paint.get(usize::from(room)).copied().unwrap_or(b.paint)
+            let room = self.room_at(px - back * dir[0], py - back * dir[1]);
+            self.wall_paint.get(room).copied().unwrap_or(b.paint)
         } else {
             b.paint
         };
@@ -351,12 +359,12 @@ impl Renderer {
         let (slant, kb) = (l.splat(0.37), l.splat_i(kb));
         let colour = Colour::new(l, paint.rgb, class);
         let map = tex.map(paint.tex);
-        let mut i = first::<L>(r);
+        let mut i = r;
         while i < end {
             let vk = l.sub(vk0, l.mul(l.load(&self.row_y[i..i + L::N]), dvk));
             let idx = texel_index(l, l.add(uk, l.mul(slant, vk)), vk);
             let k = l.shr::<8>(l.mul16(kb, l.gather16(map, idx)));
-            put(l, pix, i, r, end, colour.at(l, k));
+            put(l, pix, i, colour.at(l, k));
             i += L::N;
         }
     }
@@ -381,11 +389,11 @@ fn horizontal<L: Lanes>(
     pix: &mut [u32],
 ) {
     let colour = Colour::new(l, paint.rgb, class);
-    let mut i = first::<L>(a);
+    let mut i = a;
     if paint.tex == 0 {
         while i < b {
             let k = bright(l.load(&t[i..i + L::N]), &kb[i..i + L::N]);
-            put(l, pix, i, a, b, colour.at(l, k));
+            put(l, pix, i, colour.at(l, k));
             i += L::N;
         }
         return;
@@ -397,7 +405,7 @@ fn horizontal<L: Lanes>(
         let tv = l.load(&t[i..i + L::N]);
         let idx = texel_index(l, l.add(ax, l.mul(tv, bx)), l.add(ay, l.mul(tv, by)));
         let k = l.shr::<8>(l.mul16(bright(tv, &kb[i..i + L::N]), l.gather16(map, idx)));
-        put(l, pix, i, a, b, colour.at(l, k));
+        put(l, pix, i, colour.at(l, k));
         i += L::N;
     }
 }
@@ -428,13 +436,14 @@ pub(super) fn write_semantic(s: &Scratch, w: usize, h: usize, out: &mut [u8]) {
     }
 }
 
-/// `write_frame` in 8 x 8 blocks of AVX2 transposes.
+/// `write_frame` in 8 x 8 blocks of AVX2 transposes; `W` and `H` are the frame's size when known
+/// at compile time (0 otherwise), and a known `H` must equal the scratch stride.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-pub(super) fn write_frame_avx2(s: &Scratch, w: usize, h: usize, frame: &mut Frame) {
+pub(super) fn write_frame_avx2<const W: usize, const H: usize>(s: &Scratch, w: usize, h: usize, frame: &mut Frame) {
     use std::arch::x86_64::*;
+    let (w, h, stride) = if W == 0 || H == 0 { (w, h, s.stride) } else { (W, H, H) };
     let n = w * h;
-    let stride = s.stride;
     assert!(stride >= h && s.depth.len() >= w * stride && s.pix.len() >= w * stride);
     assert!(frame.depth.len() == n && frame.semantic.len() == n && frame.rgb.len() == 3 * n);
     let (wb, hb) = (w / 8 * 8, h / 8 * 8);

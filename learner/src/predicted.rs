@@ -1,0 +1,521 @@
+//! Predicted representations (thesis chapter 3): the policy's planes made by the frozen,
+//! pre-trained mapper and segmenter from the RGB cross-views instead of from the simulator's
+//! ground truth. The actor (in-process or env-server environments) and the evaluation build them
+//! here, so a policy trained on predicted planes is evaluated on the same ones.
+//!
+//! For the `Ours` policy: `map` = the mapper's arg-max over (occupied, free) of the 4 cross-views,
+//! 1 = free, resampled (nearest cell centre) from the mapper's map to the policy's `map_size` cells
+//! over [`ObsSpec::map_extent`] metres (the policy's window must lie inside the mapper's); `mask` =
+//! 1 where the segmenter's arg-max class of the front view is the target's class. Inference only
+//! (batch norms use their running statistics), one batched forward pass of each network per call.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use cogmap_env::category::num_classes;
+use cogmap_env::episode::Env;
+use cogmap_env::render::Frame;
+use cogmap_models::nets::mapper::FREE;
+use cogmap_models::nets::{Mapper, Model, NetError, Network, PolicyConfig, PolicyVariant, Segmenter};
+use serde::{Deserialize, Serialize};
+
+use crate::obs::ObsSpec;
+
+/// Cross-views per observation, in the env-server's order: front, right, back, left.
+pub const VIEWS: usize = 4;
+
+/// Relative tolerance when comparing map extents (they are written as decimal metres).
+const EXTENT_TOLERANCE: f64 = 1e-4;
+
+/// Where the frozen networks' checkpoints are (as `cogmap pretrain mapper|segmenter --out DIR`
+/// writes them: `DIR/checkpoint.safetensors`, configuration included; optimizer state ignored).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PredictorPaths {
+    /// The mapper's checkpoint.
+    pub mapper: PathBuf,
+    /// The segmenter's checkpoint.
+    pub segmenter: PathBuf,
+}
+
+/// Why predicted planes could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum PredictError {
+    /// A checkpoint could not be read or is not a network of the right kind.
+    #[error("loading the {net} checkpoint {}: {cause}", path.display())]
+    Load {
+        /// "mapper" or "segmenter".
+        net: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What went wrong (boxed: it is large; in the message, not a separate source, so that
+        /// error chains do not repeat it).
+        cause: Box<NetError>,
+    },
+    /// Predicted planes exist for the `Ours` policy only.
+    #[error("predicted representations feed the `ours` policy (free-space map + target mask); this policy is {0:?}")]
+    Variant(PolicyVariant),
+    /// The mapper does not take 4 cross-views.
+    #[error("the mapper {} takes {views} views; the environments render {VIEWS} cross-views", path.display())]
+    Views {
+        /// The mapper's checkpoint.
+        path: PathBuf,
+        /// Its views.
+        views: usize,
+    },
+    /// The mapper's views are not the policy's image size (the environments render one size).
+    #[error(
+        "the mapper {} takes {mapper} x {mapper} views but the policy's images (the rendered views) are \
+         {policy} x {policy}",
+        path.display()
+    )]
+    ImageSize {
+        /// The mapper's checkpoint.
+        path: PathBuf,
+        /// The mapper's image side.
+        mapper: usize,
+        /// The policy's image side.
+        policy: usize,
+    },
+    /// The policy's map covers more ground than the mapper's.
+    #[error(
+        "the policy's map covers {policy} m but the mapper {} predicts only {mapper} m: the cells outside are unknown \
+         (use a policy map extent up to the mapper's)",
+        path.display()
+    )]
+    MapExtent {
+        /// The mapper's checkpoint.
+        path: PathBuf,
+        /// The mapper's extent in metres.
+        mapper: f32,
+        /// The policy's extent in metres.
+        policy: f32,
+    },
+    /// The segmenter's classes are not the simulator's.
+    #[error("the segmenter {} predicts {found} classes; the simulator has {expected}", path.display())]
+    Classes {
+        /// The segmenter's checkpoint.
+        path: PathBuf,
+        /// Its classes.
+        found: usize,
+        /// The simulator's classes.
+        expected: usize,
+    },
+    /// A network cannot run on the policy's sizes (its forward pass refused a dry run).
+    #[error("the {net} {} cannot take {side} x {side} images: {reason}", path.display())]
+    Unsupported {
+        /// "mapper" or "segmenter".
+        net: &'static str,
+        /// Its checkpoint.
+        path: PathBuf,
+        /// The image side.
+        side: usize,
+        /// The network's refusal.
+        reason: String,
+    },
+    /// The map spec is invalid.
+    #[error("predicted map: {0}")]
+    Config(String),
+    /// An observation's views do not have the expected size.
+    #[error("observation {index}: {found} RGB bytes, expected {expected} ({VIEWS} views of {side} x {side} x 3)")]
+    Input {
+        /// Position of the observation in the batch.
+        index: usize,
+        /// Bytes found.
+        found: usize,
+        /// Bytes expected.
+        expected: usize,
+        /// The view side.
+        side: usize,
+    },
+    /// A forward pass failed.
+    #[error("predicting the planes: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// One environment's input to the [`Predictor`]: its 4 RGB cross-views (front, right, back, left;
+/// each `side * side * 3` interleaved bytes, as `Frame::rgb` and the env-server's `rgb` carry them)
+/// and the class id of its target.
+#[derive(Clone, Copy, Debug)]
+pub struct ViewsRef<'a> {
+    /// RGB of the 4 views, concatenated.
+    pub rgb: &'a [u8],
+    /// The target's class id (the episode's target category).
+    pub target: u8,
+}
+
+/// The frozen mapper and segmenter, shaped for one policy.
+pub struct Predictor {
+    mapper: Model<Mapper>,
+    segmenter: Model<Segmenter>,
+    paths: PredictorPaths,
+    side: usize,
+    map_size: usize,
+    /// Mapper row (and column) of each policy row (and column).
+    resample: Vec<usize>,
+    mapper_size: usize,
+    device: Device,
+}
+
+impl std::fmt::Debug for Predictor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Predictor")
+            .field("paths", &self.paths)
+            .field("side", &self.side)
+            .field("map_size", &self.map_size)
+            .field("mapper_size", &self.mapper_size)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Predictor {
+    /// Loads both checkpoints (configurations from the files) and checks that they can make
+    /// `policy`'s planes as `obs` describes them; every refusal names the file.
+    pub fn load(paths: &PredictorPaths, policy: &PolicyConfig, obs: &ObsSpec) -> Result<Self, PredictError> {
+        let device = Device::Cpu;
+        if policy.variant != PolicyVariant::Ours {
+            return Err(PredictError::Variant(policy.variant));
+        }
+        let mapper = load_net::<Mapper>("mapper", &paths.mapper, &device)?;
+        let segmenter = load_net::<Segmenter>("segmenter", &paths.segmenter, &device)?;
+        Self::new(mapper, segmenter, paths.clone(), policy, obs)
+    }
+
+    /// A predictor over already-built networks (`paths` only name them in errors and logs).
+    pub fn new(
+        mapper: Model<Mapper>,
+        segmenter: Model<Segmenter>,
+        paths: PredictorPaths,
+        policy: &PolicyConfig,
+        obs: &ObsSpec,
+    ) -> Result<Self, PredictError> {
+        if policy.variant != PolicyVariant::Ours {
+            return Err(PredictError::Variant(policy.variant));
+        }
+        let side = policy.image_size;
+        let m = mapper.net.config().clone();
+        if m.views != VIEWS {
+            return Err(PredictError::Views { path: paths.mapper.clone(), views: m.views });
+        }
+        if m.image_size != side {
+            return Err(PredictError::ImageSize { path: paths.mapper.clone(), mapper: m.image_size, policy: side });
+        }
+        let classes = segmenter.net.config().num_classes;
+        if classes != num_classes() {
+            return Err(PredictError::Classes {
+                path: paths.segmenter.clone(),
+                found: classes,
+                expected: num_classes(),
+            });
+        }
+        let (pe, me) = (f64::from(obs.map_extent), f64::from(m.map_extent_m));
+        if !(pe.is_finite() && pe > 0.0) || policy.map_size == 0 {
+            return Err(PredictError::Config(format!(
+                "the policy's map must have a positive extent and size, not {} cells over {pe} m",
+                policy.map_size
+            )));
+        }
+        if !(me.is_finite() && me > 0.0) || pe > me * (1.0 + EXTENT_TOLERANCE) {
+            return Err(PredictError::MapExtent {
+                path: paths.mapper.clone(),
+                mapper: m.map_extent_m,
+                policy: obs.map_extent,
+            });
+        }
+        let resample = resample_table(policy.map_size, pe, m.map_size, me);
+        let device = Device::Cpu;
+        let me = Self {
+            mapper,
+            segmenter,
+            paths,
+            side,
+            map_size: policy.map_size,
+            resample,
+            mapper_size: m.map_size,
+            device,
+        };
+        me.dry_run()?;
+        Ok(me)
+    }
+
+    /// The checkpoints.
+    pub fn paths(&self) -> &PredictorPaths {
+        &self.paths
+    }
+
+    /// Runs both networks once on black views so that size problems show at load time.
+    fn dry_run(&self) -> Result<(), PredictError> {
+        let s = self.side;
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &self.device);
+        let unsupported = |net: &'static str, path: &Path, e: candle_core::Error| PredictError::Unsupported {
+            net,
+            path: path.to_path_buf(),
+            side: s,
+            reason: e.to_string(),
+        };
+        self.mapper
+            .net
+            .forward_t(&zeros(&[1, VIEWS, 3, s, s])?, false)
+            .map_err(|e| unsupported("mapper", &self.paths.mapper, e))?;
+        self.segmenter
+            .net
+            .forward_t(&zeros(&[1, 3, s, s])?, false)
+            .map_err(|e| unsupported("segmenter", &self.paths.segmenter, e))?;
+        Ok(())
+    }
+
+    /// The policy's planes (`map`, `mask`; each `Vec` of S * S values in {0, 1}) of each
+    /// environment's views, with one batched forward pass of each network.
+    pub fn predict(&self, batch: &[ViewsRef<'_>]) -> Result<Vec<Vec<Vec<f32>>>, PredictError> {
+        let b = batch.len();
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        let s = self.side;
+        let (hw, view) = (s * s, 3 * s * s);
+        let mut views = Vec::with_capacity(b * VIEWS * view);
+        for (index, v) in batch.iter().enumerate() {
+            if v.rgb.len() != VIEWS * view {
+                return Err(PredictError::Input { index, found: v.rgb.len(), expected: VIEWS * view, side: s });
+            }
+            for rgb in v.rgb.chunks_exact(view) {
+                push_planes(&mut views, rgb, hw);
+            }
+        }
+        let views = Tensor::from_vec(views, (b, VIEWS, 3, s, s), &self.device)?;
+        let front = views.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?;
+        let cells = self.mapper.net.forward_t(&views, false)?.argmax(1)?.to_vec3::<u32>()?;
+        let classes = self.segmenter.net.forward_t(&front, false)?.argmax(1)?.to_vec3::<u32>()?;
+        let mut out = Vec::with_capacity(b);
+        for ((cells, classes), v) in cells.iter().zip(&classes).zip(batch) {
+            let mut map = Vec::with_capacity(self.map_size * self.map_size);
+            for &i in &self.resample {
+                let row = &cells[i];
+                map.extend(self.resample.iter().map(|&j| f32::from(row[j] == FREE)));
+            }
+            let target = u32::from(v.target);
+            let mask = classes.iter().flat_map(|row| row.iter().map(move |&c| f32::from(c == target))).collect();
+            out.push(vec![map, mask]);
+        }
+        Ok(out)
+    }
+
+    /// The predicted planes of in-process environments' current states (their cameras must render
+    /// the policy's image size).
+    pub fn predict_envs<'a>(
+        &self,
+        envs: impl IntoIterator<Item = &'a Env>,
+    ) -> Result<Vec<Vec<Vec<f32>>>, PredictError> {
+        let s = self.side;
+        let mut rgb = Vec::new();
+        let mut targets = Vec::new();
+        let mut frames: [Frame; VIEWS] = std::array::from_fn(|_| Frame::new(s, s));
+        for env in envs {
+            let cam = env.camera();
+            if cam.width != s || cam.height != s {
+                return Err(PredictError::Input {
+                    index: targets.len(),
+                    found: VIEWS * cam.width * cam.height * 3,
+                    expected: VIEWS * s * s * 3,
+                    side: s,
+                });
+            }
+            env.render_views(&mut frames);
+            for f in &frames {
+                rgb.extend_from_slice(&f.rgb);
+            }
+            targets.push(env.target().class_id());
+        }
+        let per = VIEWS * 3 * s * s;
+        let batch: Vec<ViewsRef<'_>> =
+            rgb.chunks_exact(per).zip(&targets).map(|(rgb, &target)| ViewsRef { rgb, target }).collect();
+        self.predict(&batch)
+    }
+}
+
+fn load_net<N: Network>(net: &'static str, path: &Path, device: &Device) -> Result<Model<N>, PredictError> {
+    Model::<N>::from_checkpoint(path, device).map(|(m, _)| m).map_err(|source| PredictError::Load {
+        net,
+        path: path.to_path_buf(),
+        cause: Box::new(source),
+    })
+}
+
+/// Interleaved RGB bytes of one view to 3 channel planes in [0, 1], as the pre-training batches.
+fn push_planes(out: &mut Vec<f32>, rgb: &[u8], hw: usize) {
+    for c in 0..3 {
+        out.extend(rgb.chunks_exact(3).take(hw).map(|px| f32::from(px[c]) / 255.0));
+    }
+}
+
+/// For each of `cells` rows of a centred map `extent` metres wide, the row of a centred map of
+/// `src_cells` rows over `src_extent` metres whose cell holds its centre (nearest neighbour).
+fn resample_table(cells: usize, extent: f64, src_cells: usize, src_extent: f64) -> Vec<usize> {
+    let (n, m) = (cells as f64, src_cells as f64);
+    let scale = (m * extent) / (n * src_extent);
+    (0..cells)
+        .map(|i| {
+            let f = m / 2.0 + (i as f64 + 0.5 - n / 2.0) * scale;
+            (f.floor().max(0.0) as usize).min(src_cells.saturating_sub(1))
+        })
+        .collect()
+}
+
+/// Tiny randomly initialised checkpoints for tests (a mapper of 4 x 32 x 32 views to an 8 x 8 map
+/// over 3.2 m, a segmenter of the simulator's classes), written to `dir`.
+#[cfg(test)]
+pub(crate) fn tiny_checkpoints(dir: &Path) -> PredictorPaths {
+    use cogmap_models::nets::{MapperConfig, SegmenterConfig};
+    let paths = PredictorPaths { mapper: dir.join("mapper.safetensors"), segmenter: dir.join("segmenter.safetensors") };
+    let mapper = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
+    Model::<Mapper>::new(&mapper, 1, &Device::Cpu).and_then(|m| m.save(&paths.mapper)).ok();
+    let segmenter = SegmenterConfig::tiny(num_classes());
+    Model::<Segmenter>::new(&segmenter, 2, &Device::Cpu).and_then(|m| m.save(&paths.segmenter)).ok();
+    paths
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cogmap_models::nets::{MapperConfig, SegmenterConfig};
+
+    #[test]
+    fn resampling_is_the_identity_or_nearest_or_a_centred_crop() {
+        assert_eq!(resample_table(8, 3.2, 8, 3.2), (0..8).collect::<Vec<_>>());
+        assert_eq!(resample_table(4, 3.2, 8, 3.2), vec![1, 3, 5, 7]);
+        assert_eq!(resample_table(8, 3.2, 4, 3.2), vec![0, 0, 1, 1, 2, 2, 3, 3]);
+        // half the extent: the middle half of the source
+        assert_eq!(resample_table(4, 1.6, 8, 3.2), vec![2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn planes_are_binary_and_shaped_for_the_policy() {
+        let policy = PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) };
+        let mapper = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
+        let paths = PredictorPaths { mapper: "m".into(), segmenter: "s".into() };
+        let p = Predictor::new(
+            Model::new(&mapper, 1, &Device::Cpu).unwrap(),
+            Model::new(&SegmenterConfig::tiny(num_classes()), 2, &Device::Cpu).unwrap(),
+            paths,
+            &policy,
+            &ObsSpec::default(),
+        )
+        .unwrap();
+        let rgb: Vec<u8> = (0..VIEWS * 3 * 32 * 32).map(|i| (i * 7 % 251) as u8).collect();
+        let planes = p.predict(&[ViewsRef { rgb: &rgb, target: 5 }, ViewsRef { rgb: &rgb, target: 6 }]).unwrap();
+        assert_eq!(planes.len(), 2);
+        for e in &planes {
+            assert_eq!((e.len(), e[0].len(), e[1].len()), (2, 64, 1024));
+            assert!(e.iter().flatten().all(|&v| v == 0.0 || v == 1.0));
+        }
+        assert_eq!(planes[0][0], planes[1][0], "the same views give the same map");
+        // The mask is the segmenter's arg-max class of the front view compared with the target,
+        // and the map the mapper's arg-max compared with the free class.
+        let mut x = Vec::new();
+        for view in rgb.chunks_exact(3 * 32 * 32) {
+            push_planes(&mut x, view, 32 * 32);
+        }
+        let views = Tensor::from_vec(x, (1, VIEWS, 3, 32, 32), &Device::Cpu).unwrap();
+        let front = views.narrow(1, 0, 1).unwrap().squeeze(1).unwrap().contiguous().unwrap();
+        let classes = p.segmenter.net.forward_t(&front, false).unwrap().argmax(1).unwrap();
+        let classes = classes.flatten_all().unwrap().to_vec1::<u32>().unwrap();
+        let seen = classes[0] as u8;
+        let mask = &p.predict(&[ViewsRef { rgb: &rgb, target: seen }]).unwrap()[0][1];
+        assert!(mask.iter().zip(&classes).all(|(&m, &c)| m == f32::from(c == u32::from(seen))));
+        assert!(mask[0] == 1.0);
+        let cells = p.mapper.net.forward_t(&views, false).unwrap().argmax(1).unwrap();
+        let cells = cells.flatten_all().unwrap().to_vec1::<u32>().unwrap();
+        assert!(planes[0][0].iter().zip(&cells).all(|(&m, &c)| m == f32::from(c == FREE)));
+        let short = p.predict(&[ViewsRef { rgb: &rgb[1..], target: 5 }]).unwrap_err();
+        assert!(matches!(short, PredictError::Input { index: 0, .. }), "{short}");
+    }
+}
+
+#[cfg(test)]
+mod load_tests {
+    use super::*;
+    use cogmap_env::episode::{EpisodeConfig, World};
+    use cogmap_env::procgen::{Split, generate_split};
+    use cogmap_env::render::Camera;
+    use cogmap_models::nets::{MapperConfig, SegmenterConfig};
+    use std::sync::Arc;
+
+    fn policy() -> PolicyConfig {
+        PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) }
+    }
+
+    fn save_mapper(dir: &Path, name: &str, cfg: &MapperConfig) -> PathBuf {
+        let path = dir.join(name);
+        Model::<Mapper>::new(cfg, 3, &Device::Cpu).unwrap().save(&path).unwrap();
+        path
+    }
+
+    #[test]
+    fn checkpoints_load_and_predict_in_process_environments() {
+        let dir = tempfile::tempdir().unwrap();
+        let paths = tiny_checkpoints(dir.path());
+        let p = Predictor::load(&paths, &policy(), &ObsSpec::default()).unwrap();
+        let world = Arc::new(World::new(generate_split(Split::Val, 0).unwrap()).unwrap());
+        let camera = Camera { width: 32, height: 32, ..Camera::default() };
+        let envs: Vec<Env> =
+            (0..3).map(|s| Env::new(world.clone(), camera, EpisodeConfig::default(), s).unwrap()).collect();
+        let planes = p.predict_envs(&envs).unwrap();
+        assert_eq!(planes.len(), 3);
+        for e in &planes {
+            assert_eq!((e.len(), e[0].len(), e[1].len()), (2, 64, 1024));
+            assert!(e.iter().flatten().all(|&v| v == 0.0 || v == 1.0));
+        }
+        // The same files give the same planes; one environment alone gives its batch row.
+        let again = Predictor::load(&paths, &policy(), &ObsSpec::default()).unwrap();
+        assert_eq!(again.predict_envs(&envs).unwrap(), planes);
+        assert_eq!(p.predict_envs(&envs[1..2]).unwrap()[0], planes[1]);
+        // A camera of another size is refused.
+        let small = Env::new(world, Camera { width: 16, height: 16, ..Camera::default() }, EpisodeConfig::default(), 0)
+            .unwrap();
+        assert!(matches!(p.predict_envs([&small]), Err(PredictError::Input { .. })));
+    }
+
+    #[test]
+    fn missing_and_mismatched_checkpoints_are_refused_clearly() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = tiny_checkpoints(dir.path());
+        let obs = ObsSpec::default();
+        let msg = |paths: &PredictorPaths, policy: &PolicyConfig, obs: &ObsSpec| {
+            Predictor::load(paths, policy, obs).unwrap_err().to_string()
+        };
+        let missing = PredictorPaths { mapper: dir.path().join("nope.safetensors"), ..good.clone() };
+        let e = msg(&missing, &policy(), &obs);
+        assert!(e.contains("mapper") && e.contains("nope.safetensors"), "{e}");
+        let missing = PredictorPaths { segmenter: dir.path().join("gone.safetensors"), ..good.clone() };
+        let e = msg(&missing, &policy(), &obs);
+        assert!(e.contains("segmenter") && e.contains("gone.safetensors"), "{e}");
+        // The files swapped: each holds the other kind of network.
+        let swapped = PredictorPaths { mapper: good.segmenter.clone(), segmenter: good.mapper.clone() };
+        let e = msg(&swapped, &policy(), &obs);
+        assert!(e.contains("holds a `segmenter` network, not a `mapper`"), "{e}");
+        // A mapper of 16 px views for a policy of 32 px images.
+        let m16 = save_mapper(dir.path(), "m16.safetensors", &MapperConfig::tiny());
+        let e = msg(&PredictorPaths { mapper: m16.clone(), ..good.clone() }, &policy(), &obs);
+        assert!(e.contains("16 x 16 views") && e.contains("32 x 32") && e.contains("m16.safetensors"), "{e}");
+        // The policy's map covers more than the mapper's; less is a centred crop.
+        let e = msg(&good, &policy(), &ObsSpec { map_extent: 4.0, ..obs });
+        assert!(e.contains("covers 4 m") && e.contains("only 3.2 m"), "{e}");
+        assert!(Predictor::load(&good, &policy(), &ObsSpec { map_extent: 1.6, ..obs }).is_ok());
+        // Another map size is resampled.
+        let big = PolicyConfig { map_size: 16, ..policy() };
+        let p = Predictor::load(&good, &big, &obs).unwrap();
+        let rgb = vec![128u8; VIEWS * 3 * 32 * 32];
+        assert_eq!(p.predict(&[ViewsRef { rgb: &rgb, target: 3 }]).unwrap()[0][0].len(), 256);
+        // A segmenter of other classes; a policy that does not take a map and a mask.
+        let s5 = dir.path().join("s5.safetensors");
+        Model::<Segmenter>::new(&SegmenterConfig::tiny(5), 1, &Device::Cpu).unwrap().save(&s5).unwrap();
+        let e = msg(&PredictorPaths { segmenter: s5, ..good.clone() }, &policy(), &obs);
+        assert!(e.contains("predicts 5 classes") && e.contains("s5.safetensors"), "{e}");
+        let aop = PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Aop) };
+        assert!(matches!(Predictor::load(&good, &aop, &obs), Err(PredictError::Variant(PolicyVariant::Aop))));
+        // Images too small for the segmenter's dilations (16 px: a 2 x 2 map at stride 8).
+        let p16 = PolicyConfig::tiny(PolicyVariant::Ours);
+        let e = msg(&PredictorPaths { mapper: m16, ..good }, &p16, &obs);
+        assert!(e.contains("segmenter") && e.contains("cannot take 16 x 16"), "{e}");
+    }
+}

@@ -1,5 +1,5 @@
 //! A small end-to-end run without a transport: one actor feeding the learner in process, with
-//! fixed seeds, then the greedy policy against the random one on the training house.
+//! fixed seeds, then the sampled policy against the random one on the training house.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use cogmap_actor::{Actor, ActorConfig, make_envs};
@@ -10,9 +10,10 @@ use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::{Learner, LearnerConfig};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 
-// Fails today: after 190k frames (~30 s) the greedy arg-max policy succeeds in 0 of 40 episodes,
-// random in 1 of 40; `cogmap train --preset quick` needs ~8M frames to beat random. Kept, ignored,
-// to be made to pass (e.g. a denser reward or an easier house).
+// Fails today: after 190k frames (~30 s idle) the policy, sampling its actions, succeeds in 1 of
+// 40 episodes (SPL 0.008), random in 1 of 40 (SPL 0.003); greedy arg-max did no better.
+// `cogmap train --preset quick` needs millions of frames to beat random. Kept, ignored, to be made
+// to pass (e.g. a denser reward or an easier house).
 #[test]
 #[ignore = "does not pass yet: a test-sized run does not learn to beat random"]
 fn a_short_fixed_seed_run_beats_random_on_its_training_house() {

@@ -5,7 +5,6 @@
 //! predicted ones of those frozen pre-trained networks. Stops on Ctrl-C / SIGTERM (or, with
 //! `--exit-on-stdin-eof`, when its standard input closes: how `cogmap train` stops its actors).
 
-use std::io::Read;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -151,15 +150,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     crate::learner::on_shutdown_signal(stop.clone())?;
     if args.exit_on_stdin_eof {
         let s = stop.clone();
-        std::thread::Builder::new()
-            .name("stdin-eof".into())
-            .spawn(move || {
-                let mut buf = [0u8; 256];
-                let mut stdin = std::io::stdin();
-                while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
-                s.store(true, Ordering::Release);
-            })
-            .context("starting the stdin watcher")?;
+        crate::learner::on_stdin_eof(move || s.store(true, Ordering::Release))?;
     }
 
     let reconnect = Reconnect {

@@ -132,6 +132,22 @@ impl LearnerArgs {
     }
 }
 
+/// Calls `then` once standard input reaches its end or fails, from a thread of its own (how
+/// `cogmap train` stops its children: it closes their stdin).
+pub fn on_stdin_eof(then: impl FnOnce() + Send + 'static) -> Result<()> {
+    std::thread::Builder::new()
+        .name("stdin-eof".into())
+        .spawn(move || {
+            use std::io::Read;
+            let mut buf = [0u8; 256];
+            let mut stdin = std::io::stdin();
+            while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
+            then();
+        })
+        .context("starting the stdin watcher")?;
+    Ok(())
+}
+
 /// Sets `flag` on Ctrl-C or SIGTERM (from a small background thread).
 pub fn on_shutdown_signal(flag: Arc<AtomicBool>) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("signal runtime")?;
@@ -367,9 +383,9 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
                         Ok(p) => {
                             tracing::info!(
                                 update = p.update,
-                                spl = p.spl,
-                                success = p.success_rate,
-                                length = p.average_length,
+                                spl = p.report.spl,
+                                success = p.report.success_rate,
+                                length = p.report.average_length,
                                 secs = p.eval_secs,
                                 "periodic evaluation"
                             );
@@ -380,7 +396,7 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
                             if let Some(prom) = &prometheus {
                                 prom.set_eval(&p);
                             }
-                            last_spl = Some(p.spl);
+                            last_spl = Some(p.report.spl);
                         }
                         Err(e) => tracing::warn!("{e}"),
                     }
@@ -660,7 +676,7 @@ mod tests {
         let evals: Vec<EvalPoint> =
             lines(&out.join("eval.jsonl")).into_iter().map(|v| serde_json::from_value(v).unwrap()).collect();
         assert!(!evals.is_empty());
-        assert!(evals.iter().all(|e| e.houses == 1 && e.episodes == 2 && e.spl <= 1.0), "{evals:?}");
+        assert!(evals.iter().all(|e| e.houses == 1 && e.report.episodes == 2 && e.report.spl <= 1.0), "{evals:?}");
         assert!(evals.windows(2).all(|w| w[0].update <= w[1].update && w[0].wall_secs < w[1].wall_secs));
         let resumed = CheckpointDir::new(out.join("checkpoints"), 3).unwrap().resume().unwrap();
         let l = resumed.learner.unwrap();

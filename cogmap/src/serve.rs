@@ -139,16 +139,9 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
 /// tokio's stdin would keep the runtime from shutting down while a read is pending).
 fn watch_stdin_eof() -> anyhow::Result<tokio::sync::oneshot::Receiver<()>> {
     let (tx, rx) = tokio::sync::oneshot::channel();
-    std::thread::Builder::new()
-        .name("stdin-eof".into())
-        .spawn(move || {
-            use std::io::Read;
-            let mut buf = [0u8; 256];
-            let mut stdin = std::io::stdin();
-            while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
-            let _ = tx.send(());
-        })
-        .context("starting the stdin watcher")?;
+    crate::learner::on_stdin_eof(move || {
+        let _ = tx.send(());
+    })?;
     Ok(rx)
 }
 

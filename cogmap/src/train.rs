@@ -156,30 +156,6 @@ pub struct TrainArgs {
     local_envs: bool,
 }
 
-/// One evaluated policy in `summary.json`.
-#[derive(Serialize)]
-struct PolicySummary {
-    success_within_ms: [f64; 5],
-    success_rate: f64,
-    spl: f64,
-    average_length: f64,
-    average_return: f64,
-    episodes: usize,
-}
-
-impl From<&EvalReport> for PolicySummary {
-    fn from(r: &EvalReport) -> Self {
-        PolicySummary {
-            success_within_ms: r.success_within_ms,
-            success_rate: r.success_rate,
-            spl: r.spl,
-            average_length: r.average_length,
-            average_return: r.average_return,
-            episodes: r.episodes,
-        }
-    }
-}
-
 #[derive(Serialize)]
 struct Summary {
     preset: String,
@@ -190,10 +166,10 @@ struct Summary {
     train_houses: u64,
     test_houses: u64,
     /// The trained policy, greedy (arg-max actions).
-    trained: PolicySummary,
+    trained: EvalReport,
     /// The trained policy sampling its actions from its softmax, as it acts in training.
-    trained_sampled: PolicySummary,
-    random: PolicySummary,
+    trained_sampled: EvalReport,
+    random: EvalReport,
     total_frames: u64,
     total_updates: u64,
     train_seconds: f64,
@@ -433,9 +409,9 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
         actors,
         train_houses: preset.train_houses,
         test_houses: preset.test_houses,
-        trained: (&greedy).into(),
-        trained_sampled: (&sampled).into(),
-        random: (&random).into(),
+        trained: greedy,
+        trained_sampled: sampled,
+        random,
         total_frames: counters.frames,
         total_updates: counters.updates,
         train_seconds,

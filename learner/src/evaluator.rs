@@ -14,7 +14,7 @@ use cogmap_env::procgen::Split;
 use cogmap_models::nets::PolicyConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{EvalConfig, EvalError, EvalPolicy, evaluate, load_houses};
+use crate::eval::{EvalConfig, EvalError, EvalPolicy, EvalReport, evaluate, load_houses};
 use crate::learner::{LearnerError, PolicyReplica, WeightsSnapshot};
 
 /// Which houses a periodic evaluation uses and how.
@@ -48,18 +48,9 @@ pub struct EvalPoint {
     pub eval_secs: f64,
     /// Houses evaluated.
     pub houses: u64,
-    /// Fraction of episodes that succeeded within 1, 2, 3, 4 and 5 times their minimal steps.
-    pub success_within_ms: [f64; 5],
-    /// Fraction of episodes that succeeded within the step limit.
-    pub success_rate: f64,
-    /// Success weighted by path length.
-    pub spl: f64,
-    /// Mean episode length in steps.
-    pub average_length: f64,
-    /// Mean undiscounted return.
-    pub average_return: f64,
-    /// Episodes evaluated.
-    pub episodes: usize,
+    /// The evaluation's figures (flattened into the same JSON object).
+    #[serde(flatten)]
+    pub report: EvalReport,
 }
 
 /// A snapshot of the weights to evaluate, with where training was.
@@ -199,12 +190,7 @@ fn worker(
                 wall_secs: job.wall_secs,
                 eval_secs: start.elapsed().as_secs_f64(),
                 houses: worlds.len() as u64,
-                success_within_ms: r.success_within_ms,
-                success_rate: r.success_rate,
-                spl: r.spl,
-                average_length: r.average_length,
-                average_return: r.average_return,
-                episodes: r.episodes,
+                report: r,
             })
         })();
         let sent = results.send(result);
@@ -249,14 +235,14 @@ mod tests {
         assert!(!ev.try_submit(job(&l)), "a second job is refused while the first is in flight");
         let p = ev.recv().unwrap().unwrap();
         assert_eq!((p.update, p.version, p.frames, p.wall_secs), (1, 1, 8, 1.5));
-        assert_eq!((p.houses, p.episodes), (1, 2));
-        assert!(p.success_within_ms.windows(2).all(|w| w[0] <= w[1]));
+        assert_eq!((p.houses, p.report.episodes), (1, 2));
+        assert!(p.report.success_within_ms.windows(2).all(|w| w[0] <= w[1]));
         // The same figures as evaluating the learner's model directly.
         let worlds = load_houses(Split::Val, 0, 1).unwrap();
         let cfg = config(1);
         let (direct, _) = evaluate(&EvalPolicy::Greedy(l.model()), &cfg.policy, &worlds, &cfg.eval).unwrap();
         assert_eq!(
-            (p.spl, p.success_within_ms, p.average_length),
+            (p.report.spl, p.report.success_within_ms, p.report.average_length),
             (direct.spl, direct.success_within_ms, direct.average_length)
         );
         // Idle again after its result: the next job is taken.

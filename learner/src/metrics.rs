@@ -284,10 +284,10 @@ impl Metrics {
             duplicates: counters.duplicates,
             undecodable: counters.undecodable,
             eval_update: w.eval.as_ref().map(|e| e.update),
-            eval_success_within_ms: w.eval.as_ref().map(|e| e.success_within_ms),
-            eval_spl: w.eval.as_ref().map(|e| e.spl),
-            eval_average_length: w.eval.as_ref().map(|e| e.average_length),
-            eval_episodes: w.eval.as_ref().map(|e| e.episodes as u64),
+            eval_success_within_ms: w.eval.as_ref().map(|e| e.report.success_within_ms),
+            eval_spl: w.eval.as_ref().map(|e| e.report.spl),
+            eval_average_length: w.eval.as_ref().map(|e| e.report.average_length),
+            eval_episodes: w.eval.as_ref().map(|e| e.report.episodes as u64),
         }
     }
 }

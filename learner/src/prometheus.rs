@@ -308,7 +308,8 @@ pub fn render(snapshot: Option<&MetricsSnapshot>, eval: Option<&EvalPoint>, eval
     }
     f.one("evals_total", "counter", "Periodic evaluations finished.", n(evals));
     f.one("evals_skipped_total", "counter", "Periodic evaluations skipped because one was running.", n(evals_skipped));
-    if let Some(e) = eval {
+    if let Some(p) = eval {
+        let e = &p.report;
         let within: Vec<(String, Option<f64>)> = e
             .success_within_ms
             .iter()
@@ -333,8 +334,8 @@ pub fn render(snapshot: Option<&MetricsSnapshot>, eval: Option<&EvalPoint>, eval
         f.one("eval_average_length", "gauge", &format!("Mean episode length {latest}."), Some(e.average_length));
         f.one("eval_average_return", "gauge", &format!("Mean episode return {latest}."), Some(e.average_return));
         f.one("eval_episodes", "gauge", &format!("Episodes {latest}."), n(e.episodes as u64));
-        f.one("eval_update", "gauge", &format!("Learner update of the evaluated weights {latest}."), n(e.update));
-        f.one("eval_seconds", "gauge", &format!("Seconds the evaluation took {latest}."), Some(e.eval_secs));
+        f.one("eval_update", "gauge", &format!("Learner update of the evaluated weights {latest}."), n(p.update));
+        f.one("eval_seconds", "gauge", &format!("Seconds the evaluation took {latest}."), Some(p.eval_secs));
     }
     out
 }

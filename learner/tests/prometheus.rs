@@ -6,7 +6,7 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 
 use cogmap_learner::prometheus::{PrometheusServer, parse};
-use cogmap_learner::{ApplyOutcome, Counters, EvalPoint, Metrics};
+use cogmap_learner::{ApplyOutcome, Counters, EvalPoint, EvalReport, Metrics};
 
 fn get(server: &PrometheusServer, path: &str) -> (String, String) {
     let mut s = TcpStream::connect(server.local_addr()).unwrap();
@@ -54,12 +54,14 @@ fn scrape_over_loopback() {
         wall_secs: 3.0,
         eval_secs: 0.5,
         houses: 2,
-        success_within_ms: [0.125, 0.25, 0.5, 0.5, 0.75],
-        success_rate: 0.75,
-        spl: 0.375,
-        average_length: 42.5,
-        average_return: 0.5,
-        episodes: 8,
+        report: EvalReport {
+            success_within_ms: [0.125, 0.25, 0.5, 0.5, 0.75],
+            success_rate: 0.75,
+            spl: 0.375,
+            average_length: 42.5,
+            average_return: 0.5,
+            episodes: 8,
+        },
     });
     server.count_eval_skipped();
 

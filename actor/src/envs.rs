@@ -203,8 +203,11 @@ pub struct RemoteConfig {
     pub servers: Vec<EnvServerAddr>,
     /// Environments in all.
     pub envs: usize,
-    /// Training houses: environment `g` (global index) plays train-split house `g % houses`.
+    /// Training houses: environment `g` (global index) plays train-split house
+    /// `first_house + g % houses`.
     pub houses: u64,
+    /// The first training house's train-split index.
+    pub first_house: u64,
     /// The episodes.
     pub episode: EpisodeConfig,
     /// Seed of the episodes: server `k` creates its environments with seed `seed + k` (so one
@@ -425,7 +428,7 @@ impl RemoteEnvs {
 
     /// One attempt: (re)connects server `k`, creates its environments and returns their planes.
     fn create(&mut self, k: usize) -> Result<Vec<Planes>, ActorError> {
-        let houses = self.cfg.houses;
+        let (houses, first_house) = (self.cfg.houses, self.cfg.first_house);
         let s = &mut self.servers[k];
         s.conn = None;
         s.ids.clear();
@@ -433,7 +436,7 @@ impl RemoteEnvs {
         let addr = s.addr.clone();
         let err = |source: ClientError| ActorError::EnvServer { addr: addr.to_string(), source };
         let house_list: Vec<HouseSource> = (s.first..s.first + s.count)
-            .map(|g| HouseSource::Split { split: Split::Train, index: g as u64 % houses })
+            .map(|g| HouseSource::Split { split: Split::Train, index: first_house + g as u64 % houses })
             .collect();
         let base = self.cfg.seed.wrapping_add(k as u64);
         let seed = if s.created == 0 { base } else { base ^ mix(s.created) };

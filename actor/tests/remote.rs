@@ -51,6 +51,7 @@ fn remote_cfg(servers: Vec<EnvServerAddr>, policy: &PolicyConfig, envs: usize) -
         servers,
         envs,
         houses: HOUSES,
+        first_house: 0,
         episode: episode(),
         seed: episode_seed(SEED, ACTOR),
         policy: policy.clone(),

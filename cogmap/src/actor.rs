@@ -83,6 +83,9 @@ pub fn predictor_paths(mapper: Option<PathBuf>, segmenter: Option<PathBuf>) -> O
 /// Runs `cogmap actor`.
 pub fn run_actor(args: ActorArgs) -> Result<()> {
     let preset = Preset::by_name(&args.preset)?;
+    if preset.representation == crate::train::Representation::Predicted && args.mapper.is_none() {
+        anyhow::bail!("preset {} trains on predicted representations: give --mapper and --segmenter", preset.name);
+    }
     let policy = preset.learner.policy.clone();
     let houses = args.houses.unwrap_or(preset.train_houses);
     let envs = args.envs.unwrap_or(preset.envs_per_actor);
@@ -114,7 +117,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         .chain(args.env_ipc.iter().map(|n| EnvServerAddr::Ipc(n.clone())))
         .collect();
     let mut actor = if servers.is_empty() {
-        let worlds = load_houses(Split::Train, 0, houses).context("generating the training houses")?;
+        let worlds = load_houses(Split::Train, preset.train_first, houses).context("generating the training houses")?;
         let envs =
             make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
         match predictor {
@@ -128,6 +131,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
                 servers,
                 envs,
                 houses,
+                first_house: preset.train_first,
                 episode: preset.episode.clone(),
                 seed: episode_seed(args.seed, args.id),
                 policy,

@@ -7,6 +7,7 @@ mod learner;
 mod pretrain;
 mod render;
 mod serve;
+mod thesis;
 mod train;
 
 use clap::{Parser, Subcommand};

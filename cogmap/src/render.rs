@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use cogmap_env::category::Category;
-use cogmap_env::episode::{EpisodeConfig, GoalKind, World};
+use cogmap_env::episode::{EpisodeConfig, GoalKind, TargetSet, World};
 use cogmap_env::house::House;
 use cogmap_env::nav::State;
 use cogmap_env::procgen::{Split, generate, generate_split};
@@ -85,12 +85,14 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     house.save(&args.out.join("house.json")).context("writing house.json")?;
 
-    let target = match &args.target {
-        Some(name) => Some(Category::from_name(name).with_context(|| format!("unknown target category {name:?}"))?),
-        None => None,
+    let targets = match &args.target {
+        Some(name) => {
+            TargetSet::fixed(Category::from_name(name).with_context(|| format!("unknown target category {name:?}"))?)
+        }
+        None => TargetSet::Any,
     };
     let world = Arc::new(World::new(house.clone()).context("preparing the house")?);
-    let config = EpisodeConfig { target, ..EpisodeConfig::default() };
+    let config = EpisodeConfig { targets, ..EpisodeConfig::default() };
     let env = cogmap_env::episode::Env::new(world.clone(), camera, config, args.episode_seed)
         .context("starting an episode in the house")?;
     let start = env.state();

@@ -17,25 +17,55 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
-use cogmap_env::episode::EpisodeConfig;
+use cogmap_env::episode::{EpisodeConfig, TargetSet};
 use cogmap_env::procgen::Split;
 use cogmap_env::service::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
 use cogmap_env::service::ipc::{IpcClientOptions, IpcEnvClient};
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, load_houses};
+use cogmap_learner::predicted::PredictorPaths;
 use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use serde::Serialize;
+
+/// What the policy sees.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Representation {
+    /// The simulator's free-space map and target mask.
+    GroundTruth,
+    /// The frozen mapper's and segmenter's predictions (`--mapper`, `--segmenter`).
+    Predicted,
+}
+
+/// One evaluation of a trained policy: houses and the targets their episodes draw.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalGroup {
+    /// The group's name in the summary (`new_houses`, `new_targets`, `trained_scenes`, ...).
+    pub name: &'static str,
+    /// The houses' split.
+    pub split: Split,
+    /// The first house's index in the split.
+    pub first: u64,
+    /// Houses `first..first + houses`.
+    pub houses: u64,
+    /// Episodes per house.
+    pub episodes_per_house: usize,
+    /// The targets the episodes draw.
+    pub targets: TargetSet,
+}
 
 /// Everything that shapes a training run; the learner and every actor build it from its name.
 #[derive(Clone, Debug)]
 pub struct Preset {
     /// The preset's name.
-    pub name: &'static str,
+    pub name: String,
     /// The learner (and the policy inside it).
     pub learner: LearnerConfig,
-    /// The training episodes.
+    /// The training episodes (their target set included).
     pub episode: EpisodeConfig,
-    /// Training houses: `Split::Train` indices `0..train_houses`.
+    /// The first training house: `Split::Train` index.
+    pub train_first: u64,
+    /// Training houses: `Split::Train` indices `train_first..train_first + train_houses`.
     pub train_houses: u64,
     /// Environments per actor.
     pub envs_per_actor: usize,
@@ -47,19 +77,29 @@ pub struct Preset {
     pub seconds: u64,
     /// Actors `cogmap train` starts by default.
     pub actors: usize,
-    /// Evaluation on new houses.
+    /// How episodes are evaluated (the learner's periodic evaluation on validation houses, and
+    /// the evaluation after training, whose houses and targets `evals` give).
     pub eval: EvalConfig,
-    /// Evaluated houses: `Split::Test` indices `0..test_houses`.
-    pub test_houses: u64,
+    /// The evaluations after training; the first is the headline one.
+    pub evals: Vec<EvalGroup>,
+    /// What the policy is trained on; `Predicted` runs need the frozen networks.
+    pub representation: Representation,
 }
 
 impl Preset {
-    /// The preset called `name`.
+    /// The preset called `name`: `quick`, `tiny`, or one run of the thesis study
+    /// (`thesis[-tiny]-s{1,2}-{gt,predicted}`, see [`crate::thesis`]).
     pub fn by_name(name: &str) -> Result<Preset> {
         match name {
             "quick" => Ok(Preset::quick()),
             "tiny" => Ok(Preset::tiny()),
-            other => bail!("unknown preset {other:?} (known: quick, tiny)"),
+            other => match crate::thesis::ThesisRun::parse(other) {
+                Some(run) => run.preset(),
+                None => bail!(
+                    "unknown preset {other:?} (known: quick, tiny, thesis, thesis-tiny, and the thesis's runs \
+                     thesis[-tiny]-s1|s2-gt|predicted)"
+                ),
+            },
         }
     }
 
@@ -76,7 +116,7 @@ impl Preset {
         };
         let max_steps = 100;
         Preset {
-            name: "quick",
+            name: "quick".into(),
             learner: LearnerConfig {
                 policy,
                 seed: 1,
@@ -87,6 +127,7 @@ impl Preset {
             },
             // A success bonus (the thesis has none) gives the short run a clear learning signal.
             episode: EpisodeConfig { max_steps, min_distance: 5, success_reward: 1.0, ..EpisodeConfig::default() },
+            train_first: 0,
             train_houses: 8,
             envs_per_actor: 16,
             chunk_steps: 20,
@@ -94,7 +135,8 @@ impl Preset {
             seconds: 600,
             actors: 1,
             eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
-            test_houses: 5,
+            evals: vec![new_houses(5, 20)],
+            representation: Representation::GroundTruth,
         }
     }
 
@@ -102,7 +144,7 @@ impl Preset {
     pub fn tiny() -> Preset {
         let q = Preset::quick();
         Preset {
-            name: "tiny",
+            name: "tiny".into(),
             learner: LearnerConfig { policy: PolicyConfig::tiny(PolicyVariant::Ours), ..q.learner },
             episode: EpisodeConfig { max_steps: 40, ..q.episode },
             train_houses: 1,
@@ -112,9 +154,15 @@ impl Preset {
             seconds: 20,
             actors: 1,
             eval: EvalConfig { episodes_per_house: 10, max_steps: 40, ..q.eval },
-            test_houses: 1,
+            evals: vec![new_houses(1, 10)],
+            ..q
         }
     }
+}
+
+/// `houses` new (test-split) houses, every target.
+fn new_houses(houses: u64, episodes_per_house: usize) -> EvalGroup {
+    EvalGroup { name: "new_houses", split: Split::Test, first: 0, houses, episodes_per_house, targets: TargetSet::Any }
 }
 
 /// How the roles talk.
@@ -129,51 +177,94 @@ pub enum Transport {
 /// Arguments of `cogmap train`.
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// The preset (`quick`, or `tiny` for tests).
+    /// The preset: `quick`, `thesis` (the thesis's settings 1 and 2 on ground-truth and predicted
+    /// representations, one run each), or `tiny` / `thesis-tiny` for tests.
     #[arg(long, default_value = "quick")]
-    preset: String,
+    pub preset: String,
     /// Output directory: checkpoints, metrics, summary.json, learning_curve.png.
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
     /// The transport between actors and learner.
     #[arg(long, value_enum, default_value = "ipc")]
-    transport: Transport,
+    pub transport: Transport,
     /// Actor processes (default: the preset's).
     #[arg(long)]
-    actors: Option<usize>,
+    pub actors: Option<usize>,
     /// Training seconds (default: the preset's).
     #[arg(long)]
-    seconds: Option<u64>,
+    pub seconds: Option<u64>,
     /// Stop training once the learner has done this many updates, even before the time budget.
     #[arg(long)]
-    max_updates: Option<u64>,
+    pub max_updates: Option<u64>,
     /// Seed of the actors' sampling.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub seed: u64,
     /// Let the actors step in-process environments instead of starting an env-server (the
     /// behaviour before env-servers; one process fewer to look at when debugging).
     #[arg(long)]
-    local_envs: bool,
+    pub local_envs: bool,
+    /// Train (and evaluate) on predicted representations: the frozen mapper's checkpoint
+    /// (`checkpoint.safetensors` of `cogmap pretrain mapper`); needs --segmenter. The thesis
+    /// preset trains both networks first when these are not given.
+    #[arg(long, value_name = "FILE", requires = "segmenter")]
+    pub mapper: Option<PathBuf>,
+    /// The frozen segmenter's checkpoint for predicted representations; needs --mapper.
+    #[arg(long, value_name = "FILE", requires = "mapper")]
+    pub segmenter: Option<PathBuf>,
 }
 
-#[derive(Serialize)]
-struct Summary {
-    preset: String,
-    transport: String,
-    /// Where the actors' environments ran: "env-server" or "local".
-    envs: String,
-    actors: usize,
-    train_houses: u64,
-    test_houses: u64,
+/// One evaluation of the trained and the random policy.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct GroupReport {
+    /// The group's name (`new_houses`, `new_targets`, `trained_targets`, `new_scenes`, ...).
+    pub name: String,
+    /// The houses' split.
+    pub split: Split,
+    /// The houses' indices in the split.
+    pub houses: Vec<u64>,
+    /// The targets the episodes drew from.
+    pub targets: TargetSet,
     /// The trained policy, greedy (arg-max actions).
-    trained: EvalReport,
+    pub trained: EvalReport,
     /// The trained policy sampling its actions from its softmax, as it acts in training.
-    trained_sampled: EvalReport,
-    random: EvalReport,
-    total_frames: u64,
-    total_updates: u64,
-    train_seconds: f64,
-    wall_seconds: f64,
+    pub trained_sampled: EvalReport,
+    /// The random policy on the same episodes.
+    pub random: EvalReport,
+}
+
+/// `DIR/summary.json` of one training run.
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct Summary {
+    /// The preset's name.
+    pub preset: String,
+    /// The actors' and learner's transport.
+    pub transport: String,
+    /// Where the actors' environments ran: "env-server" or "local".
+    pub envs: String,
+    /// "ground_truth" or "predicted".
+    pub representation: String,
+    /// Actor processes.
+    pub actors: usize,
+    /// The training houses' train-split indices.
+    pub train_houses: Vec<u64>,
+    /// The first evaluation's houses (new houses for `quick`).
+    pub test_houses: u64,
+    /// The first evaluation's trained policy, greedy.
+    pub trained: EvalReport,
+    /// The first evaluation's trained policy, sampling.
+    pub trained_sampled: EvalReport,
+    /// The first evaluation's random policy.
+    pub random: EvalReport,
+    /// Every evaluation (the first one repeated), by group.
+    pub evaluations: Vec<GroupReport>,
+    /// Frames the learner trained on.
+    pub total_frames: u64,
+    /// Updates the learner applied.
+    pub total_updates: u64,
+    /// Seconds of training.
+    pub train_seconds: f64,
+    /// Seconds of the whole run, evaluation included.
+    pub wall_seconds: f64,
 }
 
 fn spawn(exe: &Path, args: &[String], stdin: Stdio) -> Result<Child> {
@@ -318,15 +409,41 @@ fn stop_children(children: &mut [Child], what: &str) {
     }
 }
 
-/// Runs `cogmap train`.
+/// Runs `cogmap train`: one preset's run, or every run of a study (`thesis`).
 pub fn run_train(args: TrainArgs) -> Result<()> {
-    let wall = Instant::now();
+    if let Some(study) = crate::thesis::Study::by_name(&args.preset) {
+        return crate::thesis::run_study(&args, study);
+    }
     let preset = Preset::by_name(&args.preset)?;
-    let actors = args.actors.unwrap_or(preset.actors).max(1);
-    let seconds = args.seconds.unwrap_or(preset.seconds);
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let predicted = crate::actor::predictor_paths(args.mapper.clone(), args.segmenter.clone());
+    if preset.representation == Representation::Predicted && predicted.is_none() {
+        bail!("preset {} trains on predicted representations: give --mapper and --segmenter", preset.name);
+    }
     let interrupted = Arc::new(AtomicBool::new(false));
     crate::learner::on_shutdown_signal(interrupted.clone())?;
+    if let Some(summary) = train_once(&args, &preset, &args.out, predicted.as_ref(), false, &interrupted)? {
+        println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
+    }
+    Ok(())
+}
+
+/// One training run of `preset` into `out` (`predicted`: the frozen networks the policy sees):
+/// starts the env-server, the learner and the actors, waits for the learner, stops the rest,
+/// evaluates every group of `preset.evals` and writes `out/summary.json` and the learning curve.
+/// `resume`: the learner continues from the newest checkpoint in `out`. `None` when Ctrl-C
+/// stopped it (the learner wrote its final checkpoint; no evaluation).
+pub fn train_once(
+    args: &TrainArgs,
+    preset: &Preset,
+    out: &Path,
+    predicted: Option<&PredictorPaths>,
+    resume: bool,
+    interrupted: &AtomicBool,
+) -> Result<Option<Summary>> {
+    let wall = Instant::now();
+    let actors = args.actors.unwrap_or(preset.actors).max(1);
+    let seconds = args.seconds.unwrap_or(preset.seconds);
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
 
     let exe = std::env::current_exe().context("locating the cogmap executable")?;
     let run_name = format!("cogmap-train-{}", std::process::id());
@@ -334,6 +451,15 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     let link = match args.transport {
         Transport::Ipc => vec!["--ipc".to_string(), run_name.clone()],
         Transport::Grpc => vec!["--grpc".to_string(), format!("127.0.0.1:{learner_port}")],
+    };
+    let predicted_flags: Vec<String> = match predicted {
+        Some(p) => vec![
+            "--mapper".into(),
+            p.mapper.display().to_string(),
+            "--segmenter".into(),
+            p.segmenter.display().to_string(),
+        ],
+        None => Vec::new(),
     };
     // The env-server comes first: the actors create their environments on it as they start.
     let (mut env_server, env_flags) = if args.local_envs {
@@ -344,22 +470,31 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             start_env_server(&exe, args.transport, &format!("{run_name}-env"), env_port, envs, actors)?;
         (vec![child], flags)
     };
-    let out = args.out.display().to_string();
     let mut learner_args = vec!["learner".to_string()];
     learner_args.extend(link.clone());
     learner_args.extend([
         "--out".into(),
-        out,
+        out.display().to_string(),
         "--preset".into(),
-        preset.name.into(),
+        preset.name.clone(),
         "--seconds".into(),
         seconds.to_string(),
     ]);
     if let Some(n) = args.max_updates {
         learner_args.extend(["--max-updates".into(), n.to_string()]);
     }
-    let mut learner = spawn(&exe, &learner_args, Stdio::null())?;
-    tracing::info!(actors, seconds, transport = ?args.transport, local_envs = args.local_envs, "started the learner");
+    learner_args.extend(predicted_flags.iter().cloned());
+    if resume {
+        learner_args.push("--resume".into());
+    }
+    let mut learner = match spawn(&exe, &learner_args, Stdio::null()) {
+        Ok(l) => l,
+        Err(e) => {
+            stop_children(&mut env_server, "the env-server");
+            return Err(e);
+        }
+    };
+    tracing::info!(preset = %preset.name, actors, seconds, transport = ?args.transport, local_envs = args.local_envs, "started the learner");
     let mut children = Vec::new();
     for id in 0..actors {
         let mut a = vec!["actor".to_string()];
@@ -368,12 +503,13 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
             "--id".into(),
             id.to_string(),
             "--preset".into(),
-            preset.name.into(),
+            preset.name.clone(),
             "--seed".into(),
             args.seed.to_string(),
             "--exit-on-stdin-eof".into(),
         ]);
         a.extend(env_flags.iter().cloned());
+        a.extend(predicted_flags.iter().cloned());
         children.push(spawn(&exe, &a, Stdio::piped())?);
     }
     let train_start = Instant::now();
@@ -387,44 +523,64 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     }
     if interrupted.load(Ordering::Acquire) {
         tracing::info!("interrupted: the learner wrote its final checkpoint; skipping the evaluation");
-        return Ok(());
+        return Ok(None);
     }
 
-    let ckdir = CheckpointDir::new(args.out.join("checkpoints"), 3).context("opening the checkpoints")?;
+    let ckdir = CheckpointDir::new(out.join("checkpoints"), 3).context("opening the checkpoints")?;
     let resumed = ckdir.resume().context("loading the trained policy")?;
     let trained = resumed.learner.context("the learner left no checkpoint that loads")?;
     let counters = trained.counters();
     let policy = trained.config().policy.clone();
-    tracing::info!(houses = preset.test_houses, "evaluating on new houses");
-    let worlds = load_houses(Split::Test, 0, preset.test_houses).context("generating the test houses")?;
-    let (greedy, _) =
-        evaluate(&EvalPolicy::Greedy(trained.model()), &policy, &worlds, &preset.eval).context("evaluating")?;
-    let (sampled, _) =
-        evaluate(&EvalPolicy::Sampled(trained.model()), &policy, &worlds, &preset.eval).context("evaluating")?;
-    let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &preset.eval).context("evaluating")?;
+    let mut evaluations = Vec::with_capacity(preset.evals.len());
+    for group in &preset.evals {
+        tracing::info!(group = group.name, houses = group.houses, "evaluating");
+        let what = || format!("evaluating on {}", group.name);
+        let worlds = load_houses(group.split, group.first, group.houses).with_context(what)?;
+        let cfg = EvalConfig {
+            episodes_per_house: group.episodes_per_house,
+            targets: group.targets.clone(),
+            predicted: predicted.cloned(),
+            ..preset.eval.clone()
+        };
+        let (greedy, _) = evaluate(&EvalPolicy::Greedy(trained.model()), &policy, &worlds, &cfg).with_context(what)?;
+        let (sampled, _) =
+            evaluate(&EvalPolicy::Sampled(trained.model()), &policy, &worlds, &cfg).with_context(what)?;
+        let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &cfg).with_context(what)?;
+        evaluations.push(GroupReport {
+            name: group.name.into(),
+            split: group.split,
+            houses: (group.first..group.first + group.houses).collect(),
+            targets: group.targets.clone(),
+            trained: greedy,
+            trained_sampled: sampled,
+            random,
+        });
+    }
+    let first = evaluations.first().context("the preset has no evaluation")?.clone();
     let summary = Summary {
-        preset: preset.name.into(),
+        preset: preset.name.clone(),
         transport: format!("{:?}", args.transport).to_lowercase(),
         envs: if args.local_envs { "local" } else { "env-server" }.into(),
+        representation: if predicted.is_some() { "predicted" } else { "ground_truth" }.into(),
         actors,
-        train_houses: preset.train_houses,
-        test_houses: preset.test_houses,
-        trained: greedy,
-        trained_sampled: sampled,
-        random,
+        train_houses: (preset.train_first..preset.train_first + preset.train_houses).collect(),
+        test_houses: first.houses.len() as u64,
+        trained: first.trained,
+        trained_sampled: first.trained_sampled,
+        random: first.random,
+        evaluations,
         total_frames: counters.frames,
         total_updates: counters.updates,
         train_seconds,
         wall_seconds: wall.elapsed().as_secs_f64(),
     };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
-    let path = args.out.join("summary.json");
+    let path = out.join("summary.json");
     cogmap_env::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
-    if let Err(e) = write_learning_curve(&args.out) {
+    if let Err(e) = write_learning_curve(out) {
         tracing::warn!("no learning curve: {e:#}");
     }
-    println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
-    Ok(())
+    Ok(Some(summary))
 }
 
 /// Draws `DIR/learning_curve.png` from `DIR/metrics.jsonl`: the loss per metrics window above,

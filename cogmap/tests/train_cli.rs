@@ -38,10 +38,15 @@ fn actor(name: &str, id: u64) -> Child {
 }
 
 /// Waits for `child` to exit (killing it at the deadline) and returns its last stdout line as JSON.
-fn finish(mut child: Child) -> serde_json::Value {
+fn finish(child: Child) -> serde_json::Value {
+    finish_within(child, DEADLINE)
+}
+
+/// [`finish`] with its own deadline.
+fn finish_within(mut child: Child, deadline: Duration) -> serde_json::Value {
     let start = Instant::now();
     while child.try_wait().unwrap().is_none() {
-        if start.elapsed() > DEADLINE {
+        if start.elapsed() > deadline {
             child.kill().unwrap();
             panic!("a process did not finish in time");
         }
@@ -124,4 +129,81 @@ fn train_through_env_server() {
         .status()
         .unwrap();
     assert!(!probe.success(), "the env-server {env_service} still answers after cogmap train ended");
+}
+
+/// `cogmap train --preset thesis-tiny`: the study's four runs (settings 1 and 2, on ground truth
+/// and on the predicted representations of two tiny frozen networks), through the env-server,
+/// each evaluated on its two groups; the study's summary and tables are written.
+#[test]
+fn thesis_tiny_study_runs_every_setting_and_representation() {
+    use cogmap_models::nets::{Mapper, MapperConfig, Model, Segmenter, SegmenterConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let (mapper, segmenter) = (dir.path().join("mapper.safetensors"), dir.path().join("segmenter.safetensors"));
+    let device = candle_core::Device::Cpu;
+    let mapper_cfg = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
+    Model::<Mapper>::new(&mapper_cfg, 1, &device).unwrap().save(&mapper).unwrap();
+    let classes = cogmap_env::category::num_classes();
+    Model::<Segmenter>::new(&SegmenterConfig::tiny(classes), 2, &device).unwrap().save(&segmenter).unwrap();
+    let out = dir.path().join("study");
+    let study = cogmap()
+        .args(["train", "--preset", "thesis-tiny", "--max-updates", "4", "--seconds", "600", "--mapper"])
+        .arg(&mapper)
+        .arg("--segmenter")
+        .arg(&segmenter)
+        .arg("--out")
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let summary = finish_within(study, Duration::from_secs(600));
+    let runs = summary["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        ["thesis-tiny-s1-gt", "thesis-tiny-s1-predicted", "thesis-tiny-s2-gt", "thesis-tiny-s2-predicted"]
+    );
+    for r in runs {
+        let s = &r["summary"];
+        let want = if r["representation"] == "predicted" { "predicted" } else { "ground_truth" };
+        assert_eq!(s["representation"], want, "{r}");
+        assert!(s["total_updates"].as_u64().unwrap() >= 4, "{r}");
+        let groups: Vec<&str> =
+            s["evaluations"].as_array().unwrap().iter().map(|g| g["name"].as_str().unwrap()).collect();
+        let want: &[&str] =
+            if r["setting"] == 1 { &["new_targets", "trained_targets"] } else { &["new_scenes", "trained_scenes"] };
+        assert_eq!(groups, want, "{r}");
+        for g in s["evaluations"].as_array().unwrap() {
+            for policy in ["trained", "trained_sampled", "random"] {
+                assert_eq!(g[policy]["success_within_ms"].as_array().unwrap().len(), 5, "{g}");
+                assert!(g[policy]["episodes"].as_u64().unwrap() > 0, "{g}");
+            }
+        }
+        assert!(out.join(r["name"].as_str().unwrap()).join("summary.json").is_file());
+    }
+    // setting 1 trains on some targets of its house and tests the others
+    let s1 = &runs[0]["summary"]["evaluations"];
+    let (new, trained) = (&s1[0]["targets"]["except"], &s1[1]["targets"]["only"]);
+    assert_eq!(new, trained, "{s1}");
+    assert_eq!(trained.as_array().unwrap().len(), 6, "{s1}");
+    let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(tables.contains("## Setting 1") && tables.contains("## Setting 2"), "{tables}");
+    assert!(tables.contains("ours, predicted, greedy") && tables.contains("new_scenes 5 x ms"), "{tables}");
+
+    // a second start keeps the finished runs instead of training again
+    let again = cogmap()
+        .args(["train", "--preset", "thesis-tiny", "--max-updates", "4", "--mapper"])
+        .arg(&mapper)
+        .arg("--segmenter")
+        .arg(&segmenter)
+        .arg("--out")
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let second = finish_within(again, Duration::from_secs(120));
+    assert_eq!(second["runs"], summary["runs"]);
 }

@@ -33,6 +33,36 @@ pub enum GoalKind {
     ObjectNav,
 }
 
+/// The categories an episode may draw its target from (the thesis's setting 1 trains on some
+/// targets of a house and tests on the others).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetSet {
+    /// Every usable target of the house.
+    #[default]
+    Any,
+    /// Only these categories (each must be a target of the house); one is a fixed target.
+    Only(Vec<Category>),
+    /// Every usable target of the house but these.
+    Except(Vec<Category>),
+}
+
+impl TargetSet {
+    /// A single fixed target.
+    pub fn fixed(target: Category) -> TargetSet {
+        TargetSet::Only(vec![target])
+    }
+
+    /// Whether `c` may be drawn.
+    pub fn allows(&self, c: Category) -> bool {
+        match self {
+            TargetSet::Any => true,
+            TargetSet::Only(v) => v.contains(&c),
+            TargetSet::Except(v) => !v.contains(&c),
+        }
+    }
+}
+
 /// The rules of an episode.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeConfig {
@@ -48,8 +78,8 @@ pub struct EpisodeConfig {
     pub success_reward: f32,
     /// How goal states are chosen.
     pub goal: GoalKind,
-    /// A fixed target, or `None` to draw one per episode among the house's targets.
-    pub target: Option<Category>,
+    /// The categories each episode draws its target from, uniformly.
+    pub targets: TargetSet,
 }
 
 impl Default for EpisodeConfig {
@@ -60,7 +90,7 @@ impl Default for EpisodeConfig {
             reward_scale: None,
             success_reward: 0.0,
             goal: GoalKind::BestViews,
-            target: None,
+            targets: TargetSet::Any,
         }
     }
 }
@@ -76,6 +106,9 @@ pub enum EnvError {
     /// The requested target is not a category with exactly one instance in the house.
     #[error("{} is not a target of this house (targets are categories with exactly one instance)", .0.name())]
     UnknownTarget(Category),
+    /// The target set leaves no usable target of the house.
+    #[error("no usable target of this house is in the episode's target set {0:?}")]
+    NoAllowedTarget(TargetSet),
     /// No free state qualifies as a goal of the target.
     #[error("target {} has no {kind:?} goal state (it is not seen from any free state)", .target.name())]
     NoGoals {
@@ -410,15 +443,22 @@ impl Env {
         if !config.success_reward.is_finite() {
             return Err(EnvError::Config(format!("success_reward {} must be finite", config.success_reward)));
         }
-        if let Some(t) = config.target
-            && !world.candidates.contains(&t)
-        {
-            return Err(EnvError::UnknownTarget(t));
+        if let TargetSet::Only(only) = &config.targets {
+            if only.is_empty() {
+                return Err(EnvError::Config("the target set is empty".into()));
+            }
+            if let Some(&t) = only.iter().find(|t| !world.candidates.contains(t)) {
+                return Err(EnvError::UnknownTarget(t));
+            }
         }
         let counts = world.view_counts(&camera);
         let renderer = Renderer::new(world.scene.clone(), camera);
         // placeholders until the first reset fills them in
-        let first = config.target.or_else(|| world.candidates.first().copied()).ok_or(EnvError::NoTargets)?;
+        let fixed = match &config.targets {
+            TargetSet::Only(only) => only.first().copied(),
+            _ => None,
+        };
+        let first = fixed.or_else(|| world.candidates.first().copied()).ok_or(EnvError::NoTargets)?;
         let placeholder = Arc::new(Goals {
             target: first,
             kind: config.goal,
@@ -450,19 +490,25 @@ impl Env {
         Ok(env)
     }
 
-    /// Starts a new episode: the target is `config.target` or drawn uniformly among the usable
-    /// targets; the start is drawn uniformly among the free states at oracle distance at least
+    /// Starts a new episode: the target is drawn uniformly among `config.targets` (a set of one
+    /// is fixed and draws nothing; `Any` and `Except` draw among the house's usable targets); the start is drawn uniformly among the free states at oracle distance at least
     /// `max(min_distance, 1)` (or among the farthest reachable states if none is that far). Every
     /// draw comes from the environment's seeded generator.
     pub fn reset(&mut self) -> Result<(), EnvError> {
         let world = self.world.clone();
         let kind = self.config.goal;
-        let target = match self.config.target {
-            Some(t) => t,
-            None => {
-                let targets = world.targets_for(kind, &self.camera);
+        let target = match &self.config.targets {
+            TargetSet::Only(only) if only.len() == 1 => only[0],
+            TargetSet::Only(only) => only[self.rng.random_range(0..only.len())],
+            set => {
+                let targets: Vec<Category> =
+                    world.targets_for(kind, &self.camera).into_iter().filter(|&t| set.allows(t)).collect();
                 if targets.is_empty() {
-                    return Err(EnvError::NoTargets);
+                    return Err(if matches!(set, TargetSet::Any) {
+                        EnvError::NoTargets
+                    } else {
+                        EnvError::NoAllowedTarget(set.clone())
+                    });
                 }
                 targets[self.rng.random_range(0..targets.len())]
             }
@@ -793,7 +839,11 @@ mod tests {
     #[test]
     fn min_distance_relaxes_to_the_farthest_states() {
         let (world, camera) = synthetic_world(true);
-        let cfg = EpisodeConfig { min_distance: 100_000, target: Some(Category::Bed), ..EpisodeConfig::default() };
+        let cfg = EpisodeConfig {
+            min_distance: 100_000,
+            targets: TargetSet::fixed(Category::Bed),
+            ..EpisodeConfig::default()
+        };
         let mut env = Env::new(world.clone(), camera, cfg, 5).unwrap();
         let far = world.nav().free_states().filter_map(|s| env.goals().oracle.distance(s)).max().unwrap();
         assert!(far > 30);
@@ -858,6 +908,33 @@ mod tests {
     }
 
     #[test]
+    fn target_sets_restrict_the_drawn_targets() {
+        let (world, camera) = synthetic_world(true);
+        let usable = world.targets_for(GoalKind::BestViews, &camera);
+        let drawn = |targets: TargetSet| {
+            let mut env = Env::new(world.clone(), camera, EpisodeConfig { targets, ..config(5) }, 3).unwrap();
+            let mut seen = std::collections::BTreeSet::new();
+            for _ in 0..60 {
+                seen.insert(env.target());
+                env.reset().unwrap();
+            }
+            seen
+        };
+        let set = |v: &[Category]| v.iter().copied().collect::<std::collections::BTreeSet<_>>();
+        assert_eq!(drawn(TargetSet::Any), set(&usable));
+        let two = vec![usable[0], usable[2]];
+        assert_eq!(drawn(TargetSet::Only(two.clone())), set(&two));
+        let rest: Vec<Category> = usable.iter().copied().filter(|t| !two.contains(t)).collect();
+        assert_eq!(drawn(TargetSet::Except(two)), set(&rest));
+        assert_eq!(drawn(TargetSet::fixed(usable[1])), set(&usable[1..2]));
+        let none =
+            Env::new(world.clone(), camera, EpisodeConfig { targets: TargetSet::Except(usable), ..config(5) }, 0);
+        assert!(matches!(none, Err(EnvError::NoAllowedTarget(TargetSet::Except(_)))));
+        let empty = Env::new(world.clone(), camera, EpisodeConfig { targets: TargetSet::Only(vec![]), ..config(5) }, 0);
+        assert!(matches!(empty, Err(EnvError::Config(_))));
+    }
+
+    #[test]
     fn bad_configs_are_refused() {
         let (world, camera) = synthetic_world(true);
         let bad = |cfg: EpisodeConfig| Env::new(world.clone(), camera, cfg, 0).unwrap_err();
@@ -867,11 +944,11 @@ mod tests {
             EnvError::Config(_)
         ));
         assert!(matches!(
-            bad(EpisodeConfig { target: Some(Category::Piano), ..EpisodeConfig::default() }),
+            bad(EpisodeConfig { targets: TargetSet::fixed(Category::Piano), ..EpisodeConfig::default() }),
             EnvError::UnknownTarget(Category::Piano)
         ));
         assert!(matches!(
-            bad(EpisodeConfig { target: Some(Category::Rug), ..EpisodeConfig::default() }),
+            bad(EpisodeConfig { targets: TargetSet::fixed(Category::Rug), ..EpisodeConfig::default() }),
             EnvError::NoGoals { .. }
         ));
         let cam = Camera { width: 0, ..Camera::default() };
@@ -964,7 +1041,11 @@ mod tests {
             assert!(point_rect_distance(s.position(), [1.1, 4.0], [2.9, 4.8]) <= 1.0);
             assert!(renderer.count_class(Pose::from(*s), Category::Sofa.class_id()) > 0);
         }
-        let cfg = EpisodeConfig { goal: GoalKind::ObjectNav, target: Some(Category::Sofa), ..EpisodeConfig::default() };
+        let cfg = EpisodeConfig {
+            goal: GoalKind::ObjectNav,
+            targets: TargetSet::fixed(Category::Sofa),
+            ..EpisodeConfig::default()
+        };
         let mut env = Env::new(world.clone(), camera, cfg, 2).unwrap();
         let path = env.goals().oracle.path(world.nav(), env.state()).unwrap();
         let last = path.iter().map(|&a| env.step(a)).last().unwrap();

@@ -10,7 +10,7 @@
 use std::sync::Arc;
 
 use candle_core::Device;
-use cogmap_env::episode::{EnvError, EpisodeConfig, World};
+use cogmap_env::episode::{EnvError, EpisodeConfig, TargetSet, World};
 use cogmap_env::nav::Action;
 use cogmap_env::procgen::{ProcgenError, Split, generate_split};
 use cogmap_env::render::Camera;
@@ -46,6 +46,13 @@ pub struct EvalConfig {
     /// the ground truth (`None`: ground truth).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub predicted: Option<PredictorPaths>,
+    /// The categories the episodes draw their targets from (the thesis's trained or new targets).
+    #[serde(default, skip_serializing_if = "is_any")]
+    pub targets: TargetSet,
+}
+
+fn is_any(t: &TargetSet) -> bool {
+    *t == TargetSet::Any
 }
 
 impl Default for EvalConfig {
@@ -58,6 +65,7 @@ impl Default for EvalConfig {
             obs: ObsSpec::default(),
             goal: GoalKind::BestViews,
             predicted: None,
+            targets: TargetSet::Any,
         }
     }
 }
@@ -219,6 +227,7 @@ pub fn evaluate_with(
         max_steps: cfg.max_steps,
         min_distance: cfg.min_distance,
         goal: cfg.goal,
+        targets: cfg.targets.clone(),
         ..EpisodeConfig::default()
     };
     let device = Device::Cpu;

@@ -247,6 +247,22 @@ async fn bad_inputs_get_clear_statuses_and_change_nothing() {
     assert!(status.message().contains("unknown split \"nope\""), "{}", status.message());
     let status = raw.create_envs(request(pb::HouseSpec { source: None })).await.unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
+    // target sets: an unknown category, or both a set and exclusions
+    let seeded = || pb::HouseSpec { source: Some(pb::house_spec::Source::Seed(3)) };
+    let with_episode = |episode: pb::EpisodeSpec| pb::CreateEnvsRequest {
+        houses: vec![seeded()],
+        episode: Some(episode),
+        ..Default::default()
+    };
+    let unknown_target = pb::EpisodeSpec { targets: vec!["unicorn".into()], ..Default::default() };
+    let status = raw.create_envs(with_episode(unknown_target)).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("unicorn"), "{}", status.message());
+    let both =
+        pb::EpisodeSpec { targets: vec!["sofa".into()], exclude_targets: vec!["bed".into()], ..Default::default() };
+    let status = raw.create_envs(with_episode(both)).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("not both"), "{}", status.message());
     let status = raw.step(pb::StepRequest { env_ids: vec![unknown], actions: vec![0] }).await.unwrap_err();
     assert_eq!(status.code(), Code::NotFound);
 

@@ -19,7 +19,7 @@ use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::category::{Category, class_name, num_classes};
-use crate::episode::{EpisodeConfig, GoalKind};
+use crate::episode::{EpisodeConfig, GoalKind, TargetSet};
 use crate::nav::State;
 use crate::procgen::Split;
 use crate::service::pool::{DEFAULT_MAP_EXTENT, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
@@ -183,23 +183,43 @@ pub fn episode_from_proto(spec: Option<&pb::EpisodeSpec>) -> Result<EpisodeConfi
     }
     config.success_reward = s.success_reward;
     config.goal = if s.objectnav_goal { GoalKind::ObjectNav } else { GoalKind::BestViews };
-    if !s.target.is_empty() {
-        let target = Category::from_name(&s.target)
-            .ok_or_else(|| PoolError::InvalidArgument(format!("unknown target category {:?}", s.target)))?;
-        config.target = Some(target);
-    }
+    let categories = |names: &[String]| -> Result<Vec<Category>, PoolError> {
+        names
+            .iter()
+            .map(|n| {
+                Category::from_name(n)
+                    .ok_or_else(|| PoolError::InvalidArgument(format!("unknown target category {n:?}")))
+            })
+            .collect()
+    };
+    config.targets = match (s.targets.is_empty(), s.exclude_targets.is_empty()) {
+        (true, true) => TargetSet::Any,
+        (false, true) => TargetSet::Only(categories(&s.targets)?),
+        (true, false) => TargetSet::Except(categories(&s.exclude_targets)?),
+        (false, false) => {
+            return Err(PoolError::InvalidArgument("give targets or exclude_targets, not both".into()));
+        }
+    };
     Ok(config)
 }
 
 /// The proto form of an episode config.
 pub fn episode_to_proto(config: &EpisodeConfig) -> pb::EpisodeSpec {
+    let names = |v: &[Category]| v.iter().map(|c| c.name().to_string()).collect();
     pb::EpisodeSpec {
         max_steps: config.max_steps,
         min_distance: config.min_distance as f32,
         reward_scale: config.reward_scale.unwrap_or(0.0),
         objectnav_goal: matches!(config.goal, GoalKind::ObjectNav),
         success_reward: config.success_reward,
-        target: config.target.map(|c| c.name().to_string()).unwrap_or_default(),
+        targets: match &config.targets {
+            TargetSet::Only(v) => names(v),
+            _ => Vec::new(),
+        },
+        exclude_targets: match &config.targets {
+            TargetSet::Except(v) => names(v),
+            _ => Vec::new(),
+        },
     }
 }
 

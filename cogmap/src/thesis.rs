@@ -1,0 +1,465 @@
+//! The thesis study (chapter 3, Tables 3-1 and 3-2): `cogmap train --preset thesis` trains and
+//! evaluates four runs, one after the other, each in its own directory:
+//! - setting 1 (`s1`): one training house, 6 of its targets; tested on those targets and on the
+//!   house's other targets;
+//! - setting 2 (`s2`): 4 training houses, every target; tested on those houses and on new ones;
+//!
+//! each on ground-truth (`gt`) and on predicted (`predicted`) representations. The predicted runs
+//! use the frozen networks of `--mapper` / `--segmenter`, or trains them first with
+//! `cogmap pretrain mapper|segmenter --preset full`. A finished run (its `summary.json`) is kept
+//! when the study is started again, an unfinished one resumes from its checkpoint. The study
+//! writes `DIR/summary.json` (every run's summary) and `DIR/tables.md` (the thesis's tables).
+//!
+//! `thesis-tiny` is the same study at test size.
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use cogmap_env::category::Category;
+use cogmap_env::episode::{EpisodeConfig, GoalKind, TargetSet};
+use cogmap_env::procgen::Split;
+use cogmap_env::render::Camera;
+use cogmap_learner::LearnerConfig;
+use cogmap_learner::eval::{EvalConfig, EvalReport, load_houses};
+use cogmap_learner::predicted::PredictorPaths;
+use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::train::{EvalGroup, Preset, Representation, Summary, TrainArgs, train_once};
+
+/// Targets setting 1 trains on (the thesis's 6).
+pub const SETTING1_TARGETS: usize = 6;
+/// Setting 1's house must have at least this many usable targets, so that some are new at test.
+const SETTING1_MIN_TARGETS: usize = SETTING1_TARGETS + 3;
+/// Training houses of setting 2 (the thesis's 4).
+pub const SETTING2_HOUSES: u64 = 4;
+/// Training houses searched, in index order, for setting 1's house.
+const SETTING1_SEARCH: u64 = 64;
+/// Seed of the draw of setting 1's trained targets.
+const SETTING1_SEED: u64 = 6;
+
+/// One run of the study.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ThesisRun {
+    /// The test-sized study.
+    pub tiny: bool,
+    /// The thesis's setting: 1 or 2.
+    pub setting: u8,
+    /// What the policy sees.
+    pub representation: Representation,
+}
+
+impl ThesisRun {
+    /// The run called `thesis[-tiny]-s{1,2}-{gt,predicted}`, if `name` is one.
+    pub fn parse(name: &str) -> Option<ThesisRun> {
+        let rest = name.strip_prefix("thesis-")?;
+        let (tiny, rest) = match rest.strip_prefix("tiny-") {
+            Some(r) => (true, r),
+            None => (false, rest),
+        };
+        let (setting, repr) = rest.split_once('-')?;
+        let setting = match setting {
+            "s1" => 1,
+            "s2" => 2,
+            _ => return None,
+        };
+        let representation = match repr {
+            "gt" => Representation::GroundTruth,
+            "predicted" => Representation::Predicted,
+            _ => return None,
+        };
+        Some(ThesisRun { tiny, setting, representation })
+    }
+
+    /// The run's preset name (what [`ThesisRun::parse`] reads).
+    pub fn name(&self) -> String {
+        let repr = match self.representation {
+            Representation::GroundTruth => "gt",
+            Representation::Predicted => "predicted",
+        };
+        format!("thesis-{}s{}-{repr}", if self.tiny { "tiny-" } else { "" }, self.setting)
+    }
+
+    /// The run's preset. Setting 1 generates training houses until one has enough targets.
+    pub fn preset(&self) -> Result<Preset> {
+        let mut p = if self.tiny { tiny_base() } else { full_base() };
+        p.name = self.name();
+        p.representation = self.representation;
+        let (episodes, new_houses) = if self.tiny { (3, 1) } else { (100, 10) };
+        match self.setting {
+            1 => {
+                let side = p.learner.policy.image_size;
+                let camera = Camera { width: side, height: side, ..Camera::default() };
+                let (house, trained) = setting1_targets(&camera, p.episode.goal)?;
+                p.train_first = house;
+                p.train_houses = 1;
+                p.episode.targets = TargetSet::Only(trained.clone());
+                let group = |name, targets| EvalGroup {
+                    name,
+                    split: Split::Train,
+                    first: house,
+                    houses: 1,
+                    episodes_per_house: episodes,
+                    targets,
+                };
+                p.evals = vec![
+                    group("new_targets", TargetSet::Except(trained.clone())),
+                    group("trained_targets", TargetSet::Only(trained)),
+                ];
+            }
+            2 => {
+                let houses = if self.tiny { 1 } else { SETTING2_HOUSES };
+                p.train_first = 0;
+                p.train_houses = houses;
+                let per_house = |n: u64| (episodes as u64).div_ceil(n) as usize;
+                p.evals = vec![
+                    EvalGroup {
+                        name: "new_scenes",
+                        split: Split::Test,
+                        first: 0,
+                        houses: new_houses,
+                        episodes_per_house: per_house(new_houses),
+                        targets: TargetSet::Any,
+                    },
+                    EvalGroup {
+                        name: "trained_scenes",
+                        split: Split::Train,
+                        first: 0,
+                        houses,
+                        episodes_per_house: per_house(houses),
+                        targets: TargetSet::Any,
+                    },
+                ];
+            }
+            s => bail!("the thesis has settings 1 and 2, not {s}"),
+        }
+        Ok(p)
+    }
+}
+
+/// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 2 hours of
+/// training per run.
+fn full_base() -> Preset {
+    // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.
+    let policy = PolicyConfig { variant: PolicyVariant::Ours, ..PolicyConfig::default() };
+    let max_steps = 1000;
+    Preset {
+        name: String::new(),
+        learner: LearnerConfig {
+            policy,
+            seed: 1,
+            max_chunk_steps: 20,
+            broadcast_every: 1,
+            max_policy_lag: 30,
+            ..LearnerConfig::default()
+        },
+        episode: EpisodeConfig { max_steps, min_distance: 5, ..EpisodeConfig::default() },
+        train_first: 0,
+        train_houses: 1,
+        envs_per_actor: 16,
+        chunk_steps: 20,
+        batch_chunks: 16,
+        seconds: 7200,
+        actors: 1,
+        eval: EvalConfig { episodes_per_house: 4, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
+        evals: Vec::new(),
+        representation: Representation::GroundTruth,
+    }
+}
+
+/// The study at test size: the tiny policy on 32 x 32 views (what a test's tiny mapper takes).
+fn tiny_base() -> Preset {
+    let (tiny, full) = (Preset::tiny(), full_base());
+    let max_steps = 30;
+    Preset {
+        learner: LearnerConfig {
+            policy: PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) },
+            ..full.learner
+        },
+        episode: EpisodeConfig { max_steps, ..full.episode },
+        envs_per_actor: tiny.envs_per_actor,
+        chunk_steps: tiny.chunk_steps,
+        batch_chunks: tiny.batch_chunks,
+        seconds: tiny.seconds,
+        eval: EvalConfig { max_steps, episodes_per_house: 2, ..full.eval },
+        ..full
+    }
+}
+
+/// Setting 1's house and trained targets: the first training house (in index order) with at
+/// least [`SETTING1_MIN_TARGETS`] usable targets under `camera` and `goal`, and
+/// [`SETTING1_TARGETS`] of them drawn with a fixed seed (in category order). The same in every
+/// process, so that the learner and the actors agree.
+pub fn setting1_targets(camera: &Camera, goal: GoalKind) -> Result<(u64, Vec<Category>)> {
+    for index in 0..SETTING1_SEARCH {
+        let worlds = load_houses(Split::Train, index, 1).context("generating a training house")?;
+        let Some(world) = worlds.first() else { continue };
+        let mut targets = world.targets_for(goal, camera);
+        if targets.len() < SETTING1_MIN_TARGETS {
+            continue;
+        }
+        targets.shuffle(&mut ChaCha8Rng::seed_from_u64(SETTING1_SEED));
+        let mut trained = targets[..SETTING1_TARGETS].to_vec();
+        trained.sort();
+        return Ok((index, trained));
+    }
+    bail!("none of the first {SETTING1_SEARCH} training houses has {SETTING1_MIN_TARGETS} usable targets")
+}
+
+/// The whole study: its four runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Study {
+    /// The test-sized study.
+    pub tiny: bool,
+}
+
+impl Study {
+    /// `thesis` or `thesis-tiny`.
+    pub fn by_name(name: &str) -> Option<Study> {
+        match name {
+            "thesis" => Some(Study { tiny: false }),
+            "thesis-tiny" => Some(Study { tiny: true }),
+            _ => None,
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        if self.tiny { "thesis-tiny" } else { "thesis" }
+    }
+
+    /// The runs, ground truth first in each setting.
+    pub fn runs(&self) -> Vec<ThesisRun> {
+        let mut runs = Vec::new();
+        for setting in [1, 2] {
+            for representation in [Representation::GroundTruth, Representation::Predicted] {
+                runs.push(ThesisRun { tiny: self.tiny, setting, representation });
+            }
+        }
+        runs
+    }
+}
+
+/// `DIR/summary.json` of the study.
+#[derive(Serialize)]
+struct StudySummary<'a> {
+    preset: &'static str,
+    /// The frozen networks of the predicted runs.
+    predicted: &'a PredictorPaths,
+    runs: Vec<StudyRun>,
+    wall_seconds: f64,
+}
+
+#[derive(Serialize)]
+struct StudyRun {
+    name: String,
+    setting: u8,
+    representation: Representation,
+    summary: Summary,
+}
+
+/// Runs the study into `args.out`: the frozen networks (given, or pretrained), then every run
+/// that has no summary yet.
+pub fn run_study(args: &TrainArgs, study: Study) -> Result<()> {
+    let wall = Instant::now();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    crate::learner::on_shutdown_signal(interrupted.clone())?;
+    let predicted = match crate::actor::predictor_paths(args.mapper.clone(), args.segmenter.clone()) {
+        Some(p) => p,
+        None if study.tiny => bail!("{} needs --mapper and --segmenter (it pretrains nothing)", study.name()),
+        None => pretrain_networks(&args.out.join("pretrain"))?,
+    };
+    let mut runs = Vec::new();
+    for run in study.runs() {
+        let name = run.name();
+        let dir = args.out.join(&name);
+        if let Some(summary) = finished(&dir) {
+            tracing::info!(run = %name, "already finished; keeping its summary");
+            runs.push(StudyRun { name, setting: run.setting, representation: run.representation, summary });
+            continue;
+        }
+        let preset = run.preset().with_context(|| format!("preparing {name}"))?;
+        let paths = (run.representation == Representation::Predicted).then_some(&predicted);
+        let resume = dir.join("checkpoints").is_dir();
+        tracing::info!(run = %name, resume, "training");
+        let Some(summary) =
+            train_once(args, &preset, &dir, paths, resume, &interrupted).with_context(|| format!("running {name}"))?
+        else {
+            tracing::info!("interrupted: the study stops; starting it again resumes it");
+            return Ok(());
+        };
+        runs.push(StudyRun { name, setting: run.setting, representation: run.representation, summary });
+    }
+    let tables = tables(&runs);
+    let path = args.out.join("tables.md");
+    cogmap_env::util::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    let summary =
+        StudySummary { preset: study.name(), predicted: &predicted, runs, wall_seconds: wall.elapsed().as_secs_f64() };
+    let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
+    let path = args.out.join("summary.json");
+    cogmap_env::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
+    Ok(())
+}
+
+/// The summary of a run that finished, if `dir` has one that parses.
+fn finished(dir: &Path) -> Option<Summary> {
+    let bytes = std::fs::read(dir.join("summary.json")).ok()?;
+    match serde_json::from_slice(&bytes) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), "summary.json does not parse ({e}); running again");
+            None
+        }
+    }
+}
+
+/// Trains the mapper and the segmenter with their `full` presets into `dir/{mapper,segmenter}`
+/// (each resumes from its checkpoint; a finished one, with its `result.json`, is kept).
+fn pretrain_networks(dir: &Path) -> Result<PredictorPaths> {
+    let exe = std::env::current_exe().context("locating the cogmap executable")?;
+    let checkpoint = |net: &str| -> Result<std::path::PathBuf> {
+        let out = dir.join(net);
+        let file = out.join("checkpoint.safetensors");
+        if out.join("result.json").is_file() && file.is_file() {
+            tracing::info!(net, "pretrained already");
+            return Ok(file);
+        }
+        tracing::info!(net, out = %out.display(), "pretraining for the predicted representations");
+        let status = Command::new(&exe)
+            .args(["pretrain", net, "--preset", "full", "--out"])
+            .arg(&out)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .status()
+            .with_context(|| format!("starting cogmap pretrain {net}"))?;
+        if !status.success() {
+            bail!("cogmap pretrain {net} --preset full failed ({status}); its output is in {}", out.display());
+        }
+        Ok(file)
+    };
+    Ok(PredictorPaths { mapper: checkpoint("mapper")?, segmenter: checkpoint("segmenter")? })
+}
+
+/// The thesis's Tables 3-1 and 3-2 from the runs: per setting, success rates within 1 to 5
+/// times the minimal steps on each evaluation, for random, and the trained policy (greedy and
+/// sampling) on predicted and on ground-truth representations; then SPL and average lengths.
+fn tables(runs: &[StudyRun]) -> String {
+    let mut md =
+        String::from("# cogmap thesis study\n\nSuccess rates [%] within n times the minimal steps (n x ms).\n");
+    for setting in [1u8, 2] {
+        let of_setting: Vec<&StudyRun> = runs.iter().filter(|r| r.setting == setting).collect();
+        let Some(first) = of_setting.first() else { continue };
+        let groups: Vec<&str> = first.summary.evaluations.iter().map(|g| g.name.as_str()).collect();
+        let _ = write!(md, "\n## Setting {setting}\n\n| policy |");
+        for g in &groups {
+            for n in 1..=5 {
+                let _ = write!(md, " {g} {n} x ms |");
+            }
+        }
+        md.push('\n');
+        md.push_str(&"|---".repeat(1 + 5 * groups.len()));
+        md.push_str("|\n");
+        let mut rows: Vec<(String, Vec<&EvalReport>)> =
+            vec![("random".into(), first.summary.evaluations.iter().map(|g| &g.random).collect())];
+        for r in &of_setting {
+            let repr = match r.representation {
+                Representation::GroundTruth => "ground truth",
+                Representation::Predicted => "predicted",
+            };
+            rows.push((format!("ours, {repr}, greedy"), r.summary.evaluations.iter().map(|g| &g.trained).collect()));
+            rows.push((
+                format!("ours, {repr}, sampling"),
+                r.summary.evaluations.iter().map(|g| &g.trained_sampled).collect(),
+            ));
+        }
+        for (label, reports) in &rows {
+            let _ = write!(md, "| {label} |");
+            for rep in reports {
+                for v in &rep.success_within_ms {
+                    let _ = write!(md, " {:.1} |", 100.0 * v);
+                }
+            }
+            md.push('\n');
+        }
+        md.push_str("\n| policy |");
+        for g in &groups {
+            let _ = write!(md, " {g} SPL | {g} average length | {g} episodes |");
+        }
+        md.push('\n');
+        md.push_str(&"|---".repeat(1 + 3 * groups.len()));
+        md.push_str("|\n");
+        for (label, reports) in &rows {
+            let _ = write!(md, "| {label} |");
+            for rep in reports {
+                let _ = write!(md, " {:.3} | {:.1} | {} |", rep.spl, rep.average_length, rep.episodes);
+            }
+            md.push('\n');
+        }
+    }
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn run_names_round_trip_and_the_study_has_four_runs() {
+        for tiny in [false, true] {
+            let runs = Study { tiny }.runs();
+            assert_eq!(runs.len(), 4);
+            for r in runs {
+                assert_eq!(ThesisRun::parse(&r.name()), Some(r));
+            }
+        }
+        for bad in ["thesis", "thesis-s3-gt", "thesis-s1-depth", "thesis-tiny", "quick", "thesis-s1"] {
+            assert_eq!(ThesisRun::parse(bad), None, "{bad}");
+        }
+        assert_eq!(Study::by_name("thesis-tiny"), Some(Study { tiny: true }));
+        assert!(Study::by_name("thesis-s1-gt").is_none());
+    }
+
+    #[test]
+    fn setting_1_tests_trained_and_new_targets_of_its_house() {
+        let run = ThesisRun { tiny: true, setting: 1, representation: Representation::GroundTruth };
+        let p = Preset::by_name(&run.name()).unwrap();
+        assert_eq!(p.train_houses, 1);
+        let TargetSet::Only(trained) = &p.episode.targets else { panic!("{:?}", p.episode.targets) };
+        assert_eq!(trained.len(), SETTING1_TARGETS);
+        assert_eq!(p.evals.len(), 2);
+        assert_eq!((p.evals[0].name, &p.evals[0].targets), ("new_targets", &TargetSet::Except(trained.clone())));
+        assert_eq!((p.evals[1].name, &p.evals[1].targets), ("trained_targets", &TargetSet::Only(trained.clone())));
+        assert!(p.evals.iter().all(|g| g.split == Split::Train && g.first == p.train_first && g.houses == 1));
+        // the same house and targets every time (the learner and the actors build it apart)
+        let again = Preset::by_name(&run.name()).unwrap();
+        assert_eq!((again.train_first, again.episode.targets), (p.train_first, p.episode.targets.clone()));
+        let side = p.learner.policy.image_size;
+        let camera = Camera { width: side, height: side, ..Camera::default() };
+        let world = load_houses(Split::Train, p.train_first, 1).unwrap().remove(0);
+        let usable = world.targets_for(p.episode.goal, &camera);
+        assert!(usable.len() >= SETTING1_MIN_TARGETS);
+        assert!(trained.iter().all(|t| usable.contains(t)));
+    }
+
+    #[test]
+    fn setting_2_tests_trained_and_new_scenes() {
+        let p = ThesisRun { tiny: false, setting: 2, representation: Representation::Predicted }.preset().unwrap();
+        assert_eq!((p.train_first, p.train_houses, p.representation), (0, SETTING2_HOUSES, Representation::Predicted));
+        assert_eq!(p.episode.targets, TargetSet::Any);
+        let names: Vec<_> = p.evals.iter().map(|g| (g.name, g.split, g.houses)).collect();
+        assert_eq!(names, vec![("new_scenes", Split::Test, 10), ("trained_scenes", Split::Train, SETTING2_HOUSES)]);
+        assert_eq!(p.episode.max_steps, 1000);
+        assert_eq!((p.learner.policy.image_size, p.learner.policy.map_size), (64, 32));
+    }
+}

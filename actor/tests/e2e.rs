@@ -9,13 +9,29 @@ use cogmap_learner::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
 use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::{Learner, LearnerConfig};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::optim::LrSchedule;
 
-// Fails today: after 190k frames (~30 s idle) the policy, sampling its actions, succeeds in 1 of
-// 40 episodes (SPL 0.008), random in 1 of 40 (SPL 0.003); greedy arg-max did no better.
-// `cogmap train --preset quick` needs millions of frames to beat random. Kept, ignored, to be made
-// to pass (e.g. a denser reward or an easier house).
+/// `Split::Train` house 2: one 6 x 6 m room with three targets (bed, wardrobe, potted plant), small
+/// enough for a test-sized run to learn in (`cogmap train` needs millions of frames in 8 houses).
+const HOUSE: u64 = 2;
+/// Training and evaluation episodes alike; random starts anywhere in the room.
+const MAX_STEPS: u32 = 50;
+const MIN_DISTANCE: u32 = 5;
+const ENVS: usize = 16;
+/// Short chunks: more updates for the same frames (n-step returns of 10 steps).
+const CHUNK_STEPS: usize = 10;
+/// 800 rounds of 16 x 10 steps: 128k frames, 800 updates.
+const ROUNDS: usize = 800;
+const EVAL_EPISODES: usize = 100;
+
+// Every target of the house is drawn per episode, in training as in `evaluate` (which has no
+// target setting), so the policy must learn to turn until the mask shows the target and then
+// approach it. Measured with these seeds: the sampled policy succeeds in 57 of 100 episodes (SPL
+// 0.36) with 1 rayon thread and in 42 (SPL 0.29) with 2, the random one in 1 (SPL 0.003); other
+// learner seeds (1 thread, min_distance 3) gave 30 to 57. The greedy policy is printed but not
+// asserted: being memoryless it loops wherever it errs twice, and its figures swing between runs
+// (15 to 46 successes).
 #[test]
-#[ignore = "does not pass yet: a test-sized run does not learn to beat random"]
 fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
     let policy = PolicyConfig {
         variant: PolicyVariant::Ours,
@@ -25,40 +41,63 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
         hidden: 64,
         ..PolicyConfig::default()
     };
-    let lcfg = LearnerConfig { policy: policy.clone(), seed: 2, max_chunk_steps: 20, ..LearnerConfig::default() };
+    let lcfg = LearnerConfig {
+        policy: policy.clone(),
+        seed: 2,
+        lr: LrSchedule::Constant { lr: 1e-3 },
+        max_chunk_steps: CHUNK_STEPS,
+        ..LearnerConfig::default()
+    };
     let mut learner = Learner::new(lcfg).unwrap();
-    let worlds = load_houses(Split::Train, 0, 1).unwrap();
-    let episode = EpisodeConfig { max_steps: 100, min_distance: 5, success_reward: 1.0, ..EpisodeConfig::default() };
-    let envs = make_envs(&worlds, &policy, &episode, 16, 0, 1).unwrap();
+    let worlds = load_houses(Split::Train, HOUSE, 1).unwrap();
+    let episode = EpisodeConfig {
+        max_steps: MAX_STEPS,
+        min_distance: MIN_DISTANCE,
+        success_reward: 1.0,
+        ..EpisodeConfig::default()
+    };
+    let envs = make_envs(&worlds, &policy, &episode, ENVS, 0, 1).unwrap();
     let cfg = ActorConfig {
         actor_id: 0,
         incarnation: 1,
-        chunk_steps: 20,
+        chunk_steps: CHUNK_STEPS,
         seed: 1,
         policy: policy.clone(),
         weight_seed: 2,
         obs: ObsSpec::default(),
     };
     let mut actor = Actor::new(cfg, envs).unwrap();
-    let eval = EvalConfig { episodes_per_house: 40, max_steps: 100, min_distance: 5, seed: 3, ..EvalConfig::default() };
+    let eval = EvalConfig {
+        episodes_per_house: EVAL_EPISODES,
+        max_steps: MAX_STEPS,
+        min_distance: MIN_DISTANCE,
+        seed: 3,
+        ..EvalConfig::default()
+    };
     let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &eval).unwrap();
     let (before, _) = evaluate(&EvalPolicy::Sampled(learner.model()), &policy, &worlds, &eval).unwrap();
     for _ in 0..ROUNDS {
         let chunks = actor.collect().unwrap();
         let out = learner.apply(chunks).unwrap();
-        assert_eq!((out.accepted, out.refused.len()), (16, 0));
+        assert_eq!((out.accepted, out.refused.len()), (ENVS, 0));
         // Weights reach the actor as a broadcast would bring them.
         let w = learner.weights().unwrap();
         let mut source = OneShot(Some(cogmap_link::Weights { version: w.version, data: w.bytes.into() }));
         assert!(actor.poll_weights(&mut source));
     }
+    assert_eq!(actor.weight_version(), ROUNDS as u64);
     let (after, _) = evaluate(&EvalPolicy::Sampled(learner.model()), &policy, &worlds, &eval).unwrap();
-    eprintln!("random {random:?}\nbefore {before:?}\nafter {after:?}");
-    assert!(after.success_rate > random.success_rate + 0.1, "trained {after:?} vs random {random:?}");
-    assert!(after.spl > random.spl);
+    let (greedy, _) = evaluate(&EvalPolicy::Greedy(learner.model()), &policy, &worlds, &eval).unwrap();
+    let stats = actor.stats();
+    eprintln!(
+        "training: {} episodes, {} successes\nrandom {random:?}\nbefore {before:?}\nafter  {after:?}\ngreedy {greedy:?}",
+        stats.episodes, stats.successes
+    );
+    assert_eq!(after.episodes, EVAL_EPISODES);
+    assert!(after.success_rate >= random.success_rate + 0.2, "trained {after:?} vs random {random:?}");
+    assert!(after.success_rate >= before.success_rate + 0.2, "trained {after:?} vs untrained {before:?}");
+    assert!(after.spl >= random.spl + 0.1, "trained {after:?} vs random {random:?}");
 }
-
-const ROUNDS: usize = 600;
 
 struct OneShot(Option<cogmap_link::Weights>);
 

@@ -146,32 +146,20 @@ impl ThesisRun {
 }
 
 /// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 2 hours of
-/// training per run.
+/// training per run; the learner's settings are `quick`'s.
 fn full_base() -> Preset {
+    let quick = Preset::quick();
     // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.
     let policy = PolicyConfig { variant: PolicyVariant::Ours, ..PolicyConfig::default() };
     let max_steps = 1000;
     Preset {
-        name: String::new(),
-        learner: LearnerConfig {
-            policy,
-            seed: 1,
-            max_chunk_steps: 20,
-            broadcast_every: 1,
-            max_policy_lag: 30,
-            ..LearnerConfig::default()
-        },
+        learner: LearnerConfig { policy, ..quick.learner },
         episode: EpisodeConfig { max_steps, min_distance: 5, ..EpisodeConfig::default() },
-        train_first: 0,
         train_houses: 1,
-        envs_per_actor: 16,
-        chunk_steps: 20,
-        batch_chunks: 16,
         seconds: 7200,
-        actors: 1,
-        eval: EvalConfig { episodes_per_house: 4, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
+        eval: EvalConfig { episodes_per_house: 4, max_steps, ..quick.eval },
         evals: Vec::new(),
-        representation: Representation::GroundTruth,
+        ..quick
     }
 }
 

@@ -145,19 +145,21 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     let classes = cogmap_env::category::num_classes();
     Model::<Segmenter>::new(&SegmenterConfig::tiny(classes), 2, &device).unwrap().save(&segmenter).unwrap();
     let out = dir.path().join("study");
-    let study = cogmap()
-        .args(["train", "--preset", "thesis-tiny", "--max-updates", "4", "--seconds", "600", "--mapper"])
-        .arg(&mapper)
-        .arg("--segmenter")
-        .arg(&segmenter)
-        .arg("--out")
-        .arg(&out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let summary = finish_within(study, Duration::from_secs(600));
+    let study = || {
+        cogmap()
+            .args(["train", "--preset", "thesis-tiny", "--max-updates", "4", "--seconds", "600", "--mapper"])
+            .arg(&mapper)
+            .arg("--segmenter")
+            .arg(&segmenter)
+            .arg("--out")
+            .arg(&out)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let summary = finish_within(study(), Duration::from_secs(600));
     let runs = summary["runs"].as_array().unwrap();
     let names: Vec<&str> = runs.iter().map(|r| r["name"].as_str().unwrap()).collect();
     assert_eq!(
@@ -192,18 +194,6 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     assert!(tables.contains("ours, predicted, greedy") && tables.contains("new_scenes 5 x ms"), "{tables}");
 
     // a second start keeps the finished runs instead of training again
-    let again = cogmap()
-        .args(["train", "--preset", "thesis-tiny", "--max-updates", "4", "--mapper"])
-        .arg(&mapper)
-        .arg("--segmenter")
-        .arg(&segmenter)
-        .arg("--out")
-        .arg(&out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let second = finish_within(again, Duration::from_secs(120));
+    let second = finish_within(study(), Duration::from_secs(120));
     assert_eq!(second["runs"], summary["runs"]);
 }

@@ -277,7 +277,7 @@ impl Kernels {
 }
 
 /// Cell size of the grid the column rays walk.
-const GRID_CELL: f32 = 0.5;
+const GRID_CELL: f32 = 1.0;
 
 /// A box in a grid cell: what a column ray tests it with.
 #[derive(Clone, Copy, Debug)]
@@ -358,10 +358,70 @@ pub struct Renderer {
     /// The scene's room grid, then `NO_ROOM` padding (read at `room_grid.len() - PAD` for points
     /// outside the grid).
     room_grid: Vec<u8>,
+    /// Per room: a rectangle of room-grid cells (min x, min y, max x, max y, inclusive; empty if
+    /// min > max) that holds only that room, so that a run of floor rows whose nearest and
+    /// farthest points lie in it lies wholly in that room.
+    room_rects: Vec<[i32; 4]>,
 }
 
 const NEAR: f32 = 0.02;
 const FAR: f32 = 1.0e4;
+
+/// Per room of `scene`: the largest rectangle of room-grid cells of that room only that peeling
+/// the room's bounding box side by side finds (see `Renderer::room_rects`).
+fn room_rects(scene: &Scene) -> Vec<[i32; 4]> {
+    let (nx, ny) = (scene.room_nx, scene.room_ny);
+    let grid = &scene.room_grid;
+    let rooms = scene.floors.len().min(usize::from(crate::scene::NO_ROOM));
+    let mut rects = vec![[0, 0, -1, -1]; rooms];
+    if grid.len() < nx * ny {
+        return rects;
+    }
+    let mut bbox = vec![[usize::MAX, usize::MAX, 0, 0]; rooms];
+    let mut seen = vec![false; rooms];
+    for gy in 0..ny {
+        for (gx, &room) in grid[gy * nx..(gy + 1) * nx].iter().enumerate() {
+            if let Some(b) = bbox.get_mut(usize::from(room)) {
+                *b = [b[0].min(gx), b[1].min(gy), b[2].max(gx), b[3].max(gy)];
+                seen[usize::from(room)] = true;
+            }
+        }
+    }
+    for (room, (rect, b)) in rects.iter_mut().zip(&bbox).enumerate() {
+        if !seen[room] {
+            continue;
+        }
+        let only = |x0: usize, y0: usize, x1: usize, y1: usize| {
+            (y0..=y1).all(|gy| grid[gy * nx + x0..=gy * nx + x1].iter().all(|&c| usize::from(c) == room))
+        };
+        let [mut x0, mut y0, mut x1, mut y1] = *b;
+        // peel every side whose edge holds another room until none does
+        loop {
+            if x0 > x1 || y0 > y1 {
+                break;
+            }
+            let before = [x0, y0, x1, y1];
+            if !only(x0, y0, x0, y1) {
+                x0 += 1;
+            } else if !only(x1, y0, x1, y1) {
+                x1 -= 1;
+            } else if !only(x0, y0, x1, y0) {
+                y0 += 1;
+            } else if !only(x0, y1, x1, y1) {
+                y1 -= 1;
+            }
+            // (an edge that is one column or row is tested as the min side first, so a max side
+            // never passes below its min side)
+            if before == [x0, y0, x1, y1] {
+                break;
+            }
+        }
+        if x0 <= x1 && y0 <= y1 && only(x0, y0, x1, y1) {
+            *rect = [x0 as i32, y0 as i32, x1 as i32, y1 as i32];
+        }
+    }
+    rects
+}
 
 /// Extends a per-row table by `PAD` copies of its last entry.
 fn padded<T: Copy + Default>(mut v: Vec<T>) -> Vec<T> {
@@ -415,6 +475,7 @@ impl Renderer {
             .collect();
         let floor_paint = scene.floors.iter().map(Paint::of).collect();
         let wall_paint = scene.walls.iter().map(Paint::of).collect();
+        let room_rects = room_rects(&scene);
         let mut room_grid = scene.room_grid.clone();
         room_grid.extend([crate::scene::NO_ROOM; PAD]);
         Renderer {
@@ -434,6 +495,7 @@ impl Renderer {
             floor_paint,
             wall_paint,
             room_grid,
+            room_rects,
         }
     }
 

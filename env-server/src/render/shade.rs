@@ -241,6 +241,59 @@ impl Renderer {
         usize::from(self.room_grid.get(gy * scene.room_nx + gx).copied().unwrap_or(NO_ROOM))
     }
 
+    /// The room under every row of `r..end` (floor or ceiling rows, `r < end`), if the points
+    /// under the first and the last row lie in that room's `room_rects` rectangle: the points of
+    /// the rows between lie between them (each step of the vector lookup in `shade_plane` is
+    /// monotonic in the depth, and the depths are monotonic over floor or ceiling rows), so in
+    /// the rectangle too.
+    #[inline(always)]
+    fn run_room(&self, pose: Pose, dir: [f32; 2], r: usize, end: usize) -> Option<usize> {
+        let (ta, tb) = (self.plane_depth[r], self.plane_depth[end - 1]);
+        let scene = &*self.scene;
+        let lookup = |gx: i32, gy: i32| {
+            let (gx, gy) = (gx as u32 as usize, gy as u32 as usize);
+            if gx >= scene.room_nx || gy >= scene.room_ny {
+                return None;
+            }
+            let room = usize::from(*self.room_grid.get(gy * scene.room_nx + gx)?);
+            Some((room, *self.room_rects.get(room)?))
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::*;
+            // SAFETY: SSE2 is part of the x86-64 baseline. The steps are those of the vector
+            // lookup in `shade_plane` (`cvttps` included) for the two points (x, y) at once.
+            unsafe {
+                let t = _mm_setr_ps(ta, ta, tb, tb);
+                let d = _mm_setr_ps(dir[0], dir[1], dir[0], dir[1]);
+                let p = _mm_add_ps(_mm_setr_ps(pose.x, pose.y, pose.x, pose.y), _mm_mul_ps(t, d));
+                // negative (the vector lookup's `outside`) or NaN
+                if _mm_movemask_ps(_mm_cmpge_ps(p, _mm_setzero_ps())) != 0xf {
+                    return None;
+                }
+                let g = _mm_cvttps_epi32(_mm_mul_ps(p, _mm_set1_ps(1.0 / ROOM_CELL)));
+                let (ax, ay) = (_mm_cvtsi128_si32(g), _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(g)));
+                let (room, rect) = lookup(ax, ay)?;
+                let rect = _mm_loadu_si128(rect.as_ptr().cast());
+                let (lo, hi) = (_mm_shuffle_epi32::<0b01_00_01_00>(rect), _mm_shuffle_epi32::<0b11_10_11_10>(rect));
+                let out = _mm_or_si128(_mm_cmpgt_epi32(lo, g), _mm_cmpgt_epi32(g, hi));
+                (_mm_movemask_epi8(out) == 0).then_some(room)
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let cell = |t: f32| {
+                let (x, y) = (pose.x + t * dir[0], pose.y + t * dir[1]);
+                // false for NaN, which the vector lookup sends outside
+                (x >= 0.0 && y >= 0.0).then(|| ((x * (1.0 / ROOM_CELL)) as i32, (y * (1.0 / ROOM_CELL)) as i32))
+            };
+            let ((ax, ay), (bx, by)) = (cell(ta)?, cell(tb)?);
+            let (room, [x0, y0, x1, y1]) = lookup(ax, ay)?;
+            let within = |x: i32, y: i32| x >= x0 && x <= x1 && y >= y0 && y <= y1;
+            (within(ax, ay) && within(bx, by)).then_some(room)
+        }
+    }
+
     /// Rows `r..end` of floor (or ceiling): the room under each decides class and paint.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
@@ -256,6 +309,28 @@ impl Renderer {
         rooms: &mut [u32],
         pix: &mut [u32],
     ) {
+        if let Some(room) = self.run_room(pose, dir, r, end) {
+            // one room under every row: the runs below with one lookup
+            if !floor {
+                if RGB {
+                    let mut i = r;
+                    while i < end {
+                        put(l, pix, i, l.load_i(&self.ceiling_pix[i..i + L::N]));
+                        i += L::N;
+                    }
+                } else {
+                    fill(l, pix, r, end, u32::from(CLASS_CEILING) << 24);
+                }
+            } else if !RGB {
+                fill(l, pix, r, end, u32::from(CLASS_FLOOR) << 24);
+            } else {
+                let paint = self.floor_paint.get(room).copied().unwrap_or(Paint::BLACK);
+                let bright = |_: L::F, kb: &[u32]| l.load_i(kb);
+                let (t, kb) = (&self.plane_depth[..], &self.plane_bright[..]);
+                horizontal(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, bright, r, end, pix);
+            }
+            return;
+        }
         let scene = &*self.scene;
         let (px, py, dx, dy) = (l.splat(pose.x), l.splat(pose.y), l.splat(dir[0]), l.splat(dir[1]));
         let inv_cell = l.splat(1.0 / ROOM_CELL);

@@ -457,3 +457,25 @@ fn every_backend_renders_the_recorded_bytes() {
         assert_eq!(h, OUTPUT_HASH, "{simd:?}");
     }
 }
+
+#[test]
+fn room_rectangles_hold_only_their_room_and_cover_most_of_it() {
+    for seed in 0..4 {
+        let scene = Scene::new(&crate::procgen::generate(seed));
+        let r = Renderer::new(Arc::new(scene.clone()), Camera::default());
+        assert_eq!(r.room_rects.len(), scene.floors.len());
+        let mut covered = 0;
+        for (room, &[x0, y0, x1, y1]) in r.room_rects.iter().enumerate() {
+            for gy in y0..=y1 {
+                for gx in x0..=x1 {
+                    let cell = scene.room_grid[gy as usize * scene.room_nx + gx as usize];
+                    assert_eq!(usize::from(cell), room, "seed {seed} cell {gx},{gy}");
+                    covered += 1;
+                }
+            }
+        }
+        // the fast path of `run_room` applies to most floor points
+        let rooms = scene.room_grid.iter().filter(|&&c| c != NO_ROOM).count();
+        assert!(covered * 10 > rooms * 7, "seed {seed}: {covered} of {rooms} cells");
+    }
+}

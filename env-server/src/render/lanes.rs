@@ -56,8 +56,8 @@ pub(crate) trait Lanes: Copy {
     fn splat_i(self, x: u32) -> Self::I;
     /// Lane `i` holds `i`.
     fn iota(self) -> Self::I;
-    /// The lanes of `a` moved down by one, `x` in the top lane.
-    fn shift_in(self, a: Self::I, x: u32) -> Self::I;
+    /// The lanes of `a` moved down by one, the first lane of `b` in the top lane.
+    fn shift_in(self, a: Self::I, b: Self::I) -> Self::I;
     /// The first `N` values of `p` (which must hold as many).
     fn load(self, p: &[f32]) -> Self::F;
     fn load_i(self, p: &[u32]) -> Self::I;
@@ -152,8 +152,8 @@ impl Lanes for Scalar {
         [0, 1, 2, 3]
     }
     #[inline(always)]
-    fn shift_in(self, a: [u32; 4], x: u32) -> [u32; 4] {
-        [a[1], a[2], a[3], x]
+    fn shift_in(self, a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
+        [a[1], a[2], a[3], b[0]]
     }
     #[inline(always)]
     fn load(self, p: &[f32]) -> [f32; 4] {
@@ -314,8 +314,8 @@ mod x86 {
             unsafe { _mm_setr_epi32(0, 1, 2, 3) }
         }
         #[inline(always)]
-        fn shift_in(self, a: __m128i, x: u32) -> __m128i {
-            unsafe { _mm_or_si128(_mm_srli_si128::<4>(a), _mm_slli_si128::<12>(_mm_cvtsi32_si128(x as i32))) }
+        fn shift_in(self, a: __m128i, b: __m128i) -> __m128i {
+            unsafe { _mm_or_si128(_mm_srli_si128::<4>(a), _mm_slli_si128::<12>(b)) }
         }
         #[inline(always)]
         fn load(self, p: &[f32]) -> __m128 {
@@ -461,11 +461,9 @@ mod x86 {
             unsafe { _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7) }
         }
         #[inline(always)]
-        fn shift_in(self, a: __m256i, x: u32) -> __m256i {
-            unsafe {
-                let down = _mm256_permutevar8x32_epi32(a, _mm256_setr_epi32(1, 2, 3, 4, 5, 6, 7, 0));
-                _mm256_blend_epi32::<0x80>(down, _mm256_set1_epi32(x as i32))
-            }
+        fn shift_in(self, a: __m256i, b: __m256i) -> __m256i {
+            // per 128-bit half: (a.hi : a.lo) and (b.lo : a.hi) shifted down by one lane
+            unsafe { _mm256_alignr_epi8::<4>(_mm256_permute2x128_si256::<0x21>(a, b), a) }
         }
         #[inline(always)]
         fn load(self, p: &[f32]) -> __m256 {

@@ -176,7 +176,8 @@ struct Scratch {
     /// Per column: the ray's direction, and where its crossings are in `crossings`.
     dirs: Vec<[f32; 2]>,
     spans: Vec<(u32, u32)>,
-    /// The winner of each row of the current column (`h + PAD`).
+    /// The winner of each row of the current column (`stride + PAD`: `run_ends` reads a whole
+    /// vector past the last vector of rows).
     key: Vec<u32>,
     /// Bit `r` of each column's run ends: row `r` is the last of its run.
     ends: Vec<u64>,
@@ -195,10 +196,10 @@ impl Scratch {
         if self.stamp.len() < boxes {
             self.stamp.resize(boxes, 0);
         }
-        self.key.resize(h + PAD, 0);
+        self.stride = h.div_ceil(PAD) * PAD;
+        self.key.resize(self.stride + PAD, 0);
         self.ends.resize(h.div_ceil(64), 0);
         self.rooms.resize(h + PAD, 0);
-        self.stride = h.div_ceil(PAD) * PAD;
         self.depth.resize(w * self.stride + PAD, 0.0);
         self.pix.resize(w * self.stride + PAD, 0);
     }
@@ -617,7 +618,7 @@ impl Renderer {
     fn count<L: Lanes>(&self, l: L, pose: Pose, class: ClassId, s: &mut Scratch) -> u32 {
         let h = self.camera.height;
         let mut n = 0;
-        self.trace(pose, s);
+        self.trace(l, pose, s);
         for &(a, b) in &s.spans {
             let crossings = &s.crossings[a as usize..b as usize];
             // a column without a box of the class cannot contribute
@@ -649,14 +650,14 @@ impl Renderer {
     fn columns<L: Lanes, const RGB: bool, const H: usize>(&self, l: L, pose: Pose, s: &mut Scratch) {
         let (w, h) = (self.camera.width, if H == 0 { self.camera.height } else { H });
         let tex = shade::textures();
-        self.trace(pose, s);
+        self.trace(l, pose, s);
         for c in 0..w {
             let Scratch { crossings, dirs, spans, key, ends, rooms, depth, pix, stride, .. } = s;
             let (dir, (a, b)) = (dirs[c], spans[c]);
             let crossings = &crossings[a as usize..b as usize];
             let o = c * *stride;
             let (depth, pix) = (&mut depth[o..o + h + PAD], &mut pix[o..o + h + PAD]);
-            let (key, rooms, ends) = (&mut key[..h + PAD], &mut rooms[..h + PAD], &mut ends[..h.div_ceil(64)]);
+            let (key, rooms, ends) = (&mut key[..*stride + PAD], &mut rooms[..h + PAD], &mut ends[..h.div_ceil(64)]);
             self.fill_rows(l, h, crossings, depth, key);
             shade::run_ends(l, key, h, ends);
             self.shade_column::<L, RGB>(l, h, pose, dir, tex, key, ends, depth, rooms, pix);
@@ -675,11 +676,38 @@ impl Renderer {
 
     /// Walks the bucket grid along every column ray and records each box the ray crosses in front
     /// of the first full-height box, sorted by entry depth (into `s.crossings`, `s.spans`).
+    #[inline(always)]
+    fn trace<L: Lanes>(&self, _l: L, pose: Pose, s: &mut Scratch) {
+        match self.kernels {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the token proves that this CPU has AVX2
+            Kernels::Avx2(_) => unsafe { self.trace_avx2(pose, s) },
+            _ => self.trace_base(pose, s),
+        }
+    }
+
+    /// `trace_columns` for the x86-64 baseline (kept out of line: inlined into the kernels'
+    /// column loop, it makes the SSE2 code slower).
     #[inline(never)]
-    fn trace(&self, pose: Pose, s: &mut Scratch) {
+    fn trace_base(&self, pose: Pose, s: &mut Scratch) {
+        self.trace_columns(pose, s);
+    }
+
+    /// `trace_columns` compiled with AVX2 (three-operand forms: fewer register copies).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline(never)]
+    fn trace_avx2(&self, pose: Pose, s: &mut Scratch) {
+        self.trace_columns(pose, s);
+    }
+
+    /// The walk of `trace`.
+    #[inline(always)]
+    fn trace_columns(&self, pose: Pose, s: &mut Scratch) {
         let grid = &self.grid;
         let (fwd, right) = pose.axes();
         let Scratch { crossings, stamp, column, dirs, spans, .. } = s;
+        let stamp = &mut stamp[..];
         crossings.clear();
         dirs.clear();
         spans.clear();
@@ -695,6 +723,7 @@ impl Renderer {
                 stamp.fill(0);
                 *column = 1;
             }
+            let col = *column;
             let start = crossings.len();
             let inv = [1.0 / dir[0], 1.0 / dir[1]];
             let mut t_wall = FAR;
@@ -714,7 +743,7 @@ impl Renderer {
                 let mut left_y = if step_y > 0 { ny - 1 - gy } else { gy };
                 let (dcx, dcy) = (step_x as isize, (step_y * nx) as isize);
                 loop {
-                    self.visit(pose, inv, *column, cell, &mut t_wall, stamp, crossings);
+                    self.visit(pose, inv, col, cell, &mut t_wall, stamp, crossings);
                     if t_max_x < t_max_y {
                         if left_x == 0 {
                             break;
@@ -744,7 +773,7 @@ impl Renderer {
                     }
                     if gx >= 0 && gy >= 0 && gx < nx && gy < ny {
                         let cell = (gy * nx + gx) as usize;
-                        self.visit(pose, inv, *column, cell, &mut t_wall, stamp, crossings);
+                        self.visit(pose, inv, col, cell, &mut t_wall, stamp, crossings);
                     } else if (step_x > 0 && gx >= nx)
                         || (step_x < 0 && gx < 0)
                         || (step_y > 0 && gy >= ny)
@@ -881,7 +910,14 @@ fn slab(fp: &[f32; 4], pose: Pose, inv: [f32; 2]) -> (f32, f32, f32, u32) {
             let t_in = _mm_max_ss(n, _mm_shuffle_ps::<1>(n, n));
             let near = _mm_cvtss_f32(_mm_max_ss(t_in, _mm_set_ss(NEAR)));
             let face = if txn > tyn { FACE_X } else { FACE_Y };
-            (_mm_cvtss_f32(t_in), txf.min(tyf), near, face)
+            // `txf` is NaN only where `inv[0]` is infinite; elsewhere `min_ss(tyf, txf)` is
+            // `txf.min(tyf)` (NaN-free, it picks `txf` on ties as `min` does) in one instruction
+            let t_out = if inv[0].is_finite() {
+                _mm_cvtss_f32(_mm_min_ss(_mm_set_ss(tyf), _mm_set_ss(txf)))
+            } else {
+                txf.min(tyf)
+            };
+            (_mm_cvtss_f32(t_in), t_out, near, face)
         }
     }
     #[cfg(not(target_arch = "x86_64"))]

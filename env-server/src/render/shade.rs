@@ -141,10 +141,12 @@ fn run_end<L: Lanes>(l: L, v: &[u32], r: usize, limit: usize) -> usize {
 }
 
 /// Marks in `ends` the rows of a column whose key differs from the next row's (and the last row),
-/// a whole aligned vector of rows at a time (`keys` holds whole vectors past row `h`).
+/// a whole aligned vector of rows at a time (`keys` holds whole vectors past row `h`, and one
+/// more vector).
 #[inline(always)]
 pub(super) fn run_ends<L: Lanes>(l: L, keys: &[u32], h: usize, ends: &mut [u64]) {
     let lanes = (1u32 << L::N) - 1;
+    let mut v = l.load_i(&keys[..L::N]);
     for (word, e) in ends.iter_mut().enumerate() {
         let mut bits = 0u64;
         for k in 0..64 / L::N {
@@ -152,8 +154,9 @@ pub(super) fn run_ends<L: Lanes>(l: L, keys: &[u32], h: usize, ends: &mut [u64])
             if i >= h {
                 break;
             }
-            let v = l.load_i(&keys[i..i + L::N]);
-            let next = l.shift_in(v, keys[i + L::N]);
+            let after = l.load_i(&keys[i + L::N..i + 2 * L::N]);
+            let next = l.shift_in(v, after);
+            let v = std::mem::replace(&mut v, after);
             bits |= u64::from(!l.mask_bits(l.eq_i(v, next)) & lanes) << (k * L::N);
         }
         *e = bits;

@@ -83,9 +83,7 @@ pub fn predictor_paths(mapper: Option<PathBuf>, segmenter: Option<PathBuf>) -> O
 /// Runs `cogmap actor`.
 pub fn run_actor(args: ActorArgs) -> Result<()> {
     let preset = Preset::by_name(&args.preset)?;
-    if preset.representation == crate::train::Representation::Predicted && args.mapper.is_none() {
-        anyhow::bail!("preset {} trains on predicted representations: give --mapper and --segmenter", preset.name);
-    }
+    preset.check_networks(args.mapper.is_some())?;
     let policy = preset.learner.policy.clone();
     let houses = args.houses.unwrap_or(preset.train_houses);
     let envs = args.envs.unwrap_or(preset.envs_per_actor);

@@ -264,9 +264,7 @@ pub fn run_learner(args: LearnerArgs) -> Result<()> {
 /// Runs the learner until a budget is reached or `stop` is set.
 fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
     let preset = Preset::by_name(&args.preset)?;
-    if preset.representation == crate::train::Representation::Predicted && args.predicted().is_none() {
-        anyhow::bail!("preset {} trains on predicted representations: give --mapper and --segmenter", preset.name);
-    }
+    preset.check_networks(args.predicted().is_some())?;
     args.validate(&preset)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let ckdir = CheckpointDir::new(args.out.join("checkpoints"), 3).context("opening the checkpoints")?;

@@ -21,8 +21,8 @@ use cogmap_env::episode::{EpisodeConfig, TargetSet};
 use cogmap_env::procgen::Split;
 use cogmap_env::service::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
 use cogmap_env::service::ipc::{IpcClientOptions, IpcEnvClient};
-use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, load_houses};
-use cogmap_learner::predicted::PredictorPaths;
+use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
+use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use serde::Serialize;
@@ -157,6 +157,17 @@ impl Preset {
             evals: vec![new_houses(1, 10)],
             ..q
         }
+    }
+}
+
+impl Preset {
+    /// Refuses a preset that trains on predicted representations when the frozen networks
+    /// (`--mapper`, `--segmenter`) are not `given`.
+    pub fn check_networks(&self, given: bool) -> Result<()> {
+        if self.representation == Representation::Predicted && !given {
+            bail!("preset {} trains on predicted representations: give --mapper and --segmenter", self.name);
+        }
+        Ok(())
     }
 }
 
@@ -416,9 +427,7 @@ pub fn run_train(args: TrainArgs) -> Result<()> {
     }
     let preset = Preset::by_name(&args.preset)?;
     let predicted = crate::actor::predictor_paths(args.mapper.clone(), args.segmenter.clone());
-    if preset.representation == Representation::Predicted && predicted.is_none() {
-        bail!("preset {} trains on predicted representations: give --mapper and --segmenter", preset.name);
-    }
+    preset.check_networks(predicted.is_some())?;
     let interrupted = Arc::new(AtomicBool::new(false));
     crate::learner::on_shutdown_signal(interrupted.clone())?;
     if let Some(summary) = train_once(&args, &preset, &args.out, predicted.as_ref(), false, &interrupted)? {
@@ -531,6 +540,10 @@ pub fn train_once(
     let trained = resumed.learner.context("the learner left no checkpoint that loads")?;
     let counters = trained.counters();
     let policy = trained.config().policy.clone();
+    let predictor = match predicted {
+        Some(p) => Some(Predictor::load(p, &policy, &preset.eval.obs).context("loading the frozen networks")?),
+        None => None,
+    };
     let mut evaluations = Vec::with_capacity(preset.evals.len());
     for group in &preset.evals {
         tracing::info!(group = group.name, houses = group.houses, "evaluating");
@@ -539,13 +552,14 @@ pub fn train_once(
         let cfg = EvalConfig {
             episodes_per_house: group.episodes_per_house,
             targets: group.targets.clone(),
-            predicted: predicted.cloned(),
             ..preset.eval.clone()
         };
-        let (greedy, _) = evaluate(&EvalPolicy::Greedy(trained.model()), &policy, &worlds, &cfg).with_context(what)?;
-        let (sampled, _) =
-            evaluate(&EvalPolicy::Sampled(trained.model()), &policy, &worlds, &cfg).with_context(what)?;
-        let (random, _) = evaluate(&EvalPolicy::Random, &policy, &worlds, &cfg).with_context(what)?;
+        let run = |p: &EvalPolicy<'_>| {
+            evaluate_with(p, &policy, &worlds, &cfg, predictor.as_ref()).map(|(report, _)| report).with_context(what)
+        };
+        let greedy = run(&EvalPolicy::Greedy(trained.model()))?;
+        let sampled = run(&EvalPolicy::Sampled(trained.model()))?;
+        let random = run(&EvalPolicy::Random)?;
         evaluations.push(GroupReport {
             name: group.name.into(),
             split: group.split,

@@ -618,7 +618,7 @@ impl Renderer {
     fn count<L: Lanes>(&self, l: L, pose: Pose, class: ClassId, s: &mut Scratch) -> u32 {
         let h = self.camera.height;
         let mut n = 0;
-        self.trace(l, pose, s);
+        self.trace(pose, s);
         for &(a, b) in &s.spans {
             let crossings = &s.crossings[a as usize..b as usize];
             // a column without a box of the class cannot contribute
@@ -650,7 +650,7 @@ impl Renderer {
     fn columns<L: Lanes, const RGB: bool, const H: usize>(&self, l: L, pose: Pose, s: &mut Scratch) {
         let (w, h) = (self.camera.width, if H == 0 { self.camera.height } else { H });
         let tex = shade::textures();
-        self.trace(l, pose, s);
+        self.trace(pose, s);
         for c in 0..w {
             let Scratch { crossings, dirs, spans, key, ends, rooms, depth, pix, stride, .. } = s;
             let (dir, (a, b)) = (dirs[c], spans[c]);
@@ -677,7 +677,7 @@ impl Renderer {
     /// Walks the bucket grid along every column ray and records each box the ray crosses in front
     /// of the first full-height box, sorted by entry depth (into `s.crossings`, `s.spans`).
     #[inline(always)]
-    fn trace<L: Lanes>(&self, _l: L, pose: Pose, s: &mut Scratch) {
+    fn trace(&self, pose: Pose, s: &mut Scratch) {
         match self.kernels {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the token proves that this CPU has AVX2

@@ -62,6 +62,9 @@ pub struct PretrainArgs {
     /// Planner evaluation episodes per setting (training houses, held-out houses).
     #[arg(long)]
     pub episodes: Option<usize>,
+    /// Softmax temperature of the sampling planner in its evaluation (default 1).
+    #[arg(long)]
+    pub temperature: Option<f64>,
 }
 
 /// An indicatif bar per stage.
@@ -103,6 +106,14 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     if args.fuser.is_some() && kind != Kind::Planner {
         bail!("--fuser applies to the planner only");
     }
+    if let Some(t) = args.temperature {
+        if kind != Kind::Planner {
+            bail!("--temperature applies to the planner only");
+        }
+        if !(t.is_finite() && t > 0.0) {
+            bail!("--temperature must be a positive number, not {t}");
+        }
+    }
     let overrides = Overrides {
         steps: args.steps,
         batch: args.batch,
@@ -116,6 +127,7 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
             FuserArg::TargetGated => FuserKind::TargetGated,
         }),
         episodes: args.episodes,
+        temperature: args.temperature,
     };
     let mut bars = Bars { bar: None };
     let result = match (&args.preset, &args.data) {

@@ -168,18 +168,22 @@ pub struct PlannerPolicy<'a> {
     pub device: Device,
     /// `Some(seed)`: sample actions, episode `i` from a stream seeded by (`seed`, `i`).
     pub sample: Option<u64>,
+    /// The softmax temperature of sampling: below 1 the policy follows its arg-max more often and
+    /// still breaks loops.
+    pub temperature: f64,
     rngs: BTreeMap<usize, ChaCha8Rng>,
 }
 
 impl<'a> PlannerPolicy<'a> {
     /// The greedy policy of `net`.
     pub fn greedy(net: &'a Planner, device: &Device) -> Self {
-        Self { net, device: device.clone(), sample: None, rngs: BTreeMap::new() }
+        Self { net, device: device.clone(), sample: None, temperature: 1.0, rngs: BTreeMap::new() }
     }
 
-    /// The policy sampling from `net`'s softmax with streams seeded by `seed`.
-    pub fn sampled(net: &'a Planner, device: &Device, seed: u64) -> Self {
-        Self { net, device: device.clone(), sample: Some(seed), rngs: BTreeMap::new() }
+    /// The policy sampling from `net`'s softmax at `temperature` (logits divided by it; must be
+    /// positive) with streams seeded by `seed`.
+    pub fn sampled(net: &'a Planner, device: &Device, seed: u64, temperature: f64) -> Self {
+        Self { net, device: device.clone(), sample: Some(seed), temperature, rngs: BTreeMap::new() }
     }
 
     /// The planner's outputs at the current states of `envs`.
@@ -213,7 +217,8 @@ impl Policy for PlannerPolicy<'_> {
         let mut out = Vec::with_capacity(obs.len());
         for (chunk, ids) in obs.chunks(EVAL_BATCH).zip(ids.chunks(EVAL_BATCH)) {
             let input = observe(chunk, cfg.num_classes, cfg.map_size, &self.device)?;
-            let probs = candle_nn::ops::softmax(&self.net.forward(&input)?.logits, 1)?.to_vec2::<f32>()?;
+            let logits = (self.net.forward(&input)?.logits / self.temperature)?;
+            let probs = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
             for (row, &id) in probs.iter().zip(ids) {
                 let rng = self
                     .rngs

@@ -59,6 +59,8 @@ pub struct Overrides {
     pub fuser: Option<FuserKind>,
     /// Planner episodes per setting.
     pub episodes: Option<usize>,
+    /// Softmax temperature of the sampling planner.
+    pub temperature: Option<f64>,
 }
 
 impl Overrides {
@@ -88,6 +90,9 @@ impl Overrides {
         }
         if let Some(v) = self.episodes {
             cfg.episodes.count = v;
+        }
+        if let Some(v) = self.temperature {
+            cfg.episodes.temperature = v;
         }
         if let (Some(f), NetConfig::Planner(p)) = (self.fuser, &mut cfg.net) {
             p.fuser = f;

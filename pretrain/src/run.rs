@@ -110,11 +110,18 @@ pub struct EpisodeOptions {
     pub draw: usize,
     /// The seed of the episodes (targets, starts) and of the random baseline.
     pub seed: u64,
+    /// The softmax temperature of the sampling planner (1: its own distribution).
+    #[serde(default = "unit_temperature")]
+    pub temperature: f64,
+}
+
+fn unit_temperature() -> f64 {
+    1.0
 }
 
 impl Default for EpisodeOptions {
     fn default() -> Self {
-        Self { count: 60, max_steps: 500, draw: 3, seed: 2_000_003 }
+        Self { count: 60, max_steps: 500, draw: 3, seed: 2_000_003, temperature: 1.0 }
     }
 }
 
@@ -237,6 +244,12 @@ fn validation_samples(
 pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
     let started = Instant::now();
     cfg.train.validate()?;
+    if !(cfg.episodes.temperature.is_finite() && cfg.episodes.temperature > 0.0) {
+        return Err(PretrainError::Config(format!(
+            "the planner's sampling temperature must be positive, not {}",
+            cfg.episodes.temperature
+        )));
+    }
     let kind = cfg.net.kind();
     let ds = open_dataset(&cfg.data, kind)?;
     let spec = ds.spec().clone();
@@ -402,7 +415,7 @@ fn planner_setting(
         progress.advance(t as u64, &format!("{active} running"));
     })?;
     progress.end();
-    let mut sampled = PlannerPolicy::sampled(net, device, mix(opts.seed, 23));
+    let mut sampled = PlannerPolicy::sampled(net, device, mix(opts.seed, 23), opts.temperature);
     progress.begin(&format!("{name}: sampled planner episodes"), u64::from(opts.max_steps), 0);
     let sampled_records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut sampled, |t, active| {
         progress.advance(t as u64, &format!("{active} running"));
@@ -446,6 +459,7 @@ fn evaluate_planner(
         }
         out.insert((*name).to_string(), summary);
     }
+    out.insert("sampled_temperature".into(), json!(opts.temperature));
     if !drawn.is_empty() {
         write_json(&cfg.out.join("episodes").join("episodes.json"), &drawn)?;
     }

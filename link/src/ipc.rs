@@ -5,8 +5,8 @@
 //! - `NAME/chunks`: request-response, `[u8]` requests, `u64` responses, one server (the learner),
 //!   one client per actor. A request is one chunk: the 48-byte header below and the payload, which
 //!   the actor writes straight into the loaned shared memory. The learner copies the payload out
-//!   once, pushes it into its [`ChunkQueue`] (waiting while the queue is full) and only then
-//!   answers with an acknowledgement code. An actor keeps at most `window` requests unanswered
+//!   once (into a recycled buffer of a [`BufferPool`]), pushes it into its [`ChunkQueue`] (waiting
+//!   while the queue is full) and only then answers with an acknowledgement code. An actor keeps at most `window` requests unanswered
 //!   (`max_active_requests_per_client`), so a full learner queue stops the actors (backpressure)
 //!   and nothing is ever dropped. A chunk is published whole by `send` or not at all: an actor
 //!   killed mid-write leaves nothing behind.
@@ -52,10 +52,11 @@ use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as RrFactory;
 
+use crate::pool::BufferPool;
 use crate::queue::PushError;
 use crate::{
-    Bytes, CHUNK_HEADER_LEN, Chunk, ChunkHeader, ChunkQueue, ChunkSink, DEFAULT_MAX_CHUNK_BYTES, LinkError, Reconnect,
-    WeightPublisher, WeightSource, Weights,
+    Bytes, CHUNK_HEADER_LEN, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES,
+    LinkError, Reconnect, WeightPublisher, WeightSource, Weights,
 };
 
 /// The iceoryx2 flavour of every port here (thread-safe, so ports are `Send`).
@@ -366,6 +367,8 @@ fn serve(
     };
     let _ = ready.send(Ok(()));
     tracing::info!(service = name, "iceoryx2 chunk intake ready");
+    // a buffer is in the queue, in the learner's hands or being filled; more than that are idle
+    let pool = BufferPool::new(queue.queue_capacity() + config.window.max(1));
     let mut next_housekeeping = Instant::now();
     let mut housekeeping = |now: Instant| {
         if now >= next_housekeeping {
@@ -396,7 +399,7 @@ fn serve(
         };
         let code = match parse_chunk(active.payload(), config.max_chunk_bytes) {
             Ok((header, body)) => {
-                let mut chunk = Chunk { header, payload: Bytes::copy_from_slice(body) };
+                let mut chunk = Chunk { header, payload: pool.copy_from_slice(body) };
                 loop {
                     match queue.push_timeout(chunk, WAIT_SLICE) {
                         Ok(()) => break ACK_ACCEPTED,

@@ -20,10 +20,12 @@
 pub mod bench;
 pub mod grpc;
 pub mod ipc;
+pub mod pool;
 mod queue;
 
 use std::time::Duration;
 
+pub use pool::BufferPool;
 pub use prost::bytes::Bytes;
 pub use queue::ChunkQueue;
 

@@ -119,7 +119,8 @@ fn new_node() -> Result<Node<Svc>, LinkError> {
     Ok(node)
 }
 
-/// Spins for up to `spin` until `ready`; whether it became ready.
+/// Spins (yielding the core between checks) for up to `spin` until `ready`; whether it became
+/// ready.
 fn spin_until(spin: Duration, mut ready: impl FnMut() -> bool) -> bool {
     if ready() {
         return true;
@@ -129,6 +130,8 @@ fn spin_until(spin: Duration, mut ready: impl FnMut() -> bool) -> bool {
         for _ in 0..64 {
             std::hint::spin_loop();
         }
+        // with more busy threads than cores, a spinner must not keep the core the peer needs
+        std::thread::yield_now();
         if ready() {
             return true;
         }

@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 use cogmap_dataset::Kind;
 use cogmap_models::nets::planner::FuserKind;
 use cogmap_pretrain::preset::{Overrides, Preset, default_run, plan, run_plan};
-use cogmap_pretrain::{Progress, run};
+use cogmap_pretrain::{EpisodeOptions, Progress, run};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// The planner's fuser on the command line.
@@ -106,13 +106,12 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     if args.fuser.is_some() && kind != Kind::Planner {
         bail!("--fuser applies to the planner only");
     }
-    if let Some(t) = args.temperature {
+    if let Some(temperature) = args.temperature {
         if kind != Kind::Planner {
             bail!("--temperature applies to the planner only");
         }
-        if !(t.is_finite() && t > 0.0) {
-            bail!("--temperature must be a positive number, not {t}");
-        }
+        // refused here, before a preset writes its dataset
+        EpisodeOptions { temperature, ..EpisodeOptions::default() }.validate()?;
     }
     let overrides = Overrides {
         steps: args.steps,

@@ -158,9 +158,7 @@ impl Preset {
             ..q
         }
     }
-}
 
-impl Preset {
     /// Refuses a preset that trains on predicted representations when the frozen networks
     /// (`--mapper`, `--segmenter`) are not `given`.
     pub fn check_networks(&self, given: bool) -> Result<()> {

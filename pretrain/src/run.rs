@@ -119,6 +119,19 @@ fn unit_temperature() -> f64 {
     1.0
 }
 
+impl EpisodeOptions {
+    /// Refuses a sampling temperature that is not a positive number.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err(PretrainError::Config(format!(
+                "the planner's sampling temperature must be positive, not {}",
+                self.temperature
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for EpisodeOptions {
     fn default() -> Self {
         Self { count: 60, max_steps: 500, draw: 3, seed: 2_000_003, temperature: 1.0 }
@@ -244,12 +257,7 @@ fn validation_samples(
 pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
     let started = Instant::now();
     cfg.train.validate()?;
-    if !(cfg.episodes.temperature.is_finite() && cfg.episodes.temperature > 0.0) {
-        return Err(PretrainError::Config(format!(
-            "the planner's sampling temperature must be positive, not {}",
-            cfg.episodes.temperature
-        )));
-    }
+    cfg.episodes.validate()?;
     let kind = cfg.net.kind();
     let ds = open_dataset(&cfg.data, kind)?;
     let spec = ds.spec().clone();

@@ -23,7 +23,8 @@ use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::learner_service_client::LearnerServiceClient;
 use cogmap_proto::v1::learner_service_server::{LearnerService, LearnerServiceServer};
 use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Response, Status, Streaming};
 
@@ -293,13 +294,16 @@ pub async fn serve_grpc(
         shutdown.await;
         let _ = stop_tx.send(true);
     };
+    // `serve_with_incoming*` ignores the builder's TCP settings, so TCP_NODELAY is set on the
+    // incoming stream: without it Nagle holds each small acknowledgement back until the peer's
+    // delayed ACK (~40 ms), which stalls the actor's window.
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     tonic::transport::Server::builder()
-        .tcp_nodelay(true)
         .initial_stream_window_size(Some(32 << 20))
         .initial_connection_window_size(Some(64 << 20))
         .max_frame_size(Some(1 << 20))
         .add_service(service)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .map_err(|e| LinkError::Grpc(format!("server: {e}")))
 }

@@ -354,7 +354,9 @@ async fn a_client_that_goes_away_frees_its_envs() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unary_envs_live_until_closed_or_their_lease_runs_out() {
-    let config = ServerConfig { lease: Duration::from_millis(300), ..ServerConfig::default() };
+    // long enough that a loaded machine never reaps the environments between the calls below,
+    // short enough for `wait_active` (up to 20 s) to see the idle one reaped
+    let config = ServerConfig { lease: Duration::from_secs(3), ..ServerConfig::default() };
     let server = TestServer::start(config).await;
     let mut raw = server.raw().await;
     let house = |s: u64| pb::HouseSpec { source: Some(pb::house_spec::Source::Seed(s)) };

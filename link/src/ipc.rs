@@ -8,8 +8,8 @@
 //!   once (into a recycled buffer of a [`BufferPool`]), pushes it into its [`ChunkQueue`] (waiting
 //!   while the queue is full) and only then answers with an acknowledgement code. An actor keeps
 //!   at most `window` requests unanswered (`max_active_requests_per_client`), so a full learner
-//!   queue stops the actors (backpressure) and nothing is ever dropped. A chunk is published whole by `send` or not at all: an actor
-//!   killed mid-write leaves nothing behind.
+//!   queue stops the actors (backpressure) and nothing is ever dropped. A chunk is published
+//!   whole by `send` or not at all: an actor killed mid-write leaves nothing behind.
 //! - `NAME/chunks/wake-learner` and `NAME/chunks/wake-actors` (events): an actor notifies after a
 //!   request, the learner after acknowledgements, so either side sleeps instead of polling (after a
 //!   short spin: a wake-up costs 10-50 us on this kind of VM).

@@ -14,8 +14,8 @@ use std::time::Duration;
 use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::env_service_server::{EnvService, EnvServiceServer};
 use tokio::sync::{mpsc, watch};
-use tokio_stream::StreamExt;
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::server::TcpIncoming;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::category::{Category, class_name, num_classes};
@@ -566,12 +566,8 @@ pub async fn serve_grpc(
     let env_service = EnvServiceServer::new(service)
         .max_decoding_message_size(config.max_request_bytes)
         .max_encoding_message_size(config.max_response_bytes);
-    let incoming = TcpListenerStream::new(listener).map(|conn| {
-        if let Ok(stream) = &conn {
-            let _ = stream.set_nodelay(true);
-        }
-        conn
-    });
+    // `serve_with_incoming*` ignores the builder's TCP settings, so TCP_NODELAY is set here
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let result = tonic::transport::Server::builder()
         .initial_stream_window_size(Some(8 << 20))
         .initial_connection_window_size(Some(16 << 20))

@@ -9,7 +9,9 @@
 //!   while the queue is full) and only then answers with an acknowledgement code. An actor keeps
 //!   at most `window` requests unanswered (`max_active_requests_per_client`), so a full learner
 //!   queue stops the actors (backpressure) and nothing is ever dropped. A chunk is published
-//!   whole by `send` or not at all: an actor killed mid-write leaves nothing behind.
+//!   whole by `send` or not at all: an actor killed mid-write leaves nothing behind. Both copies
+//!   (and the weights' below) go through a [`HandoffCopier`], which streams them past the caches
+//!   when the host makes cached stores into lines the other core read slow.
 //! - `NAME/chunks/wake-learner` and `NAME/chunks/wake-actors` (events): an actor notifies after a
 //!   request, the learner after acknowledgements, so either side sleeps instead of polling (after a
 //!   short spin: a wake-up costs 10-50 us on this kind of VM).
@@ -52,6 +54,7 @@ use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as RrFactory;
 
+use crate::handoff::HandoffCopier;
 use crate::pool::BufferPool;
 use crate::queue::PushError;
 use crate::{
@@ -372,6 +375,7 @@ fn serve(
     tracing::info!(service = name, "iceoryx2 chunk intake ready");
     // a buffer is in the queue, in the learner's hands or being filled; more than that are idle
     let pool = BufferPool::new(queue.queue_capacity() + config.window.max(1));
+    let mut copier = HandoffCopier::new();
     let mut next_housekeeping = Instant::now();
     let mut housekeeping = |now: Instant| {
         if now >= next_housekeeping {
@@ -402,7 +406,7 @@ fn serve(
         };
         let code = match parse_chunk(active.payload(), config.max_chunk_bytes) {
             Ok((header, body)) => {
-                let mut chunk = Chunk { header, payload: pool.copy_from_slice(body) };
+                let mut chunk = Chunk { header, payload: pool.copy_from_slice(body, &mut copier) };
                 loop {
                     match queue.push_timeout(chunk, WAIT_SLICE) {
                         Ok(()) => break ACK_ACCEPTED,
@@ -432,7 +436,7 @@ fn serve(
         }
     }
     queue.set_ipc_actors(0);
-    tracing::info!(service = name, "iceoryx2 chunk intake stopped");
+    tracing::info!(service = name, streamed = copier.streamed_share(), "iceoryx2 chunk intake stopped");
     Ok(())
 }
 
@@ -493,6 +497,7 @@ pub struct IpcChunkSink {
     conn: Option<SinkConn>,
     next_seq: u64,
     latencies: Option<Vec<Duration>>,
+    copier: HandoffCopier,
 }
 
 impl std::fmt::Debug for IpcChunkSink {
@@ -511,6 +516,7 @@ impl IpcChunkSink {
             conn: None,
             next_seq: 0,
             latencies: None,
+            copier: HandoffCopier::new(),
         })
     }
 
@@ -662,6 +668,12 @@ impl IpcChunkSink {
     }
 }
 
+impl Drop for IpcChunkSink {
+    fn drop(&mut self) {
+        tracing::debug!(service = self.name, streamed = self.copier.streamed_share(), "iceoryx2 chunk sink closed");
+    }
+}
+
 impl ChunkSink for IpcChunkSink {
     fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, LinkError> {
         if payload.len() > self.config.max_chunk_bytes {
@@ -685,7 +697,7 @@ impl ChunkSink for IpcChunkSink {
             conn.client.loan_slice_uninit(CHUNK_HEADER_LEN + payload.len()).map_err(ice("loan chunk memory"))?;
         let buf = request.payload_mut();
         write_header(buf, &header);
-        buf[CHUNK_HEADER_LEN..].write_copy_of_slice(payload);
+        self.copier.copy(&mut buf[CHUNK_HEADER_LEN..], payload);
         // SAFETY: the header and the payload above initialise every byte of the slice.
         let request = unsafe { request.assume_init() };
         let pending = match request.send() {
@@ -763,6 +775,7 @@ pub struct IpcWeightPublisher {
     name: String,
     publisher: Arc<Mutex<Publisher<Svc, [u8], ()>>>,
     version: u64,
+    copier: HandoffCopier,
     stop: Arc<AtomicBool>,
     refresher: Option<JoinHandle<()>>,
     _factory: PubSubFactory<Svc, [u8], ()>,
@@ -808,6 +821,7 @@ impl IpcWeightPublisher {
             name: name.to_string(),
             publisher,
             version,
+            copier: HandoffCopier::new(),
             stop,
             refresher: Some(refresher),
             _factory: factory,
@@ -838,7 +852,7 @@ impl WeightPublisher for IpcWeightPublisher {
         head[0..4].copy_from_slice(&WEIGHTS_MAGIC.to_le_bytes());
         head[8..16].copy_from_slice(&version.to_le_bytes());
         buf[..WEIGHTS_HEADER_LEN].write_copy_of_slice(&head);
-        buf[WEIGHTS_HEADER_LEN..].write_copy_of_slice(data);
+        self.copier.copy(&mut buf[WEIGHTS_HEADER_LEN..], data);
         // SAFETY: the header and the data above initialise every byte of the slice.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(ice("publish weights"))?;

@@ -19,6 +19,7 @@
 
 pub mod bench;
 pub mod grpc;
+pub mod handoff;
 pub mod ipc;
 pub mod pool;
 mod queue;

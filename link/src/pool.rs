@@ -9,6 +9,7 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::Bytes;
+use crate::handoff::HandoffCopier;
 
 /// A bounded stack of reusable buffers. When it is empty a buffer is allocated; when it is full a
 /// returned buffer is freed, so it never holds more than `max_idle` buffers.
@@ -47,10 +48,13 @@ impl BufferPool {
         self.idle.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    /// `data` copied into a pooled buffer (a recycled one if one is large enough).
-    pub fn copy_from_slice(self: &Arc<Self>, data: &[u8]) -> Bytes {
+    /// `data` copied by `copier` into a pooled buffer (a recycled one if one is large enough).
+    pub fn copy_from_slice(self: &Arc<Self>, data: &[u8], copier: &mut HandoffCopier) -> Bytes {
         let mut buf = self.take(data.len());
-        buf.extend_from_slice(data);
+        copier.copy(&mut buf.spare_capacity_mut()[..data.len()], data);
+        // SAFETY: `take` leaves the buffer empty with room for `data.len()` bytes, all of which
+        // the copy above initialised.
+        unsafe { buf.set_len(data.len()) };
         Bytes::from_owner(Pooled { buf, pool: self.clone() })
     }
 
@@ -98,14 +102,15 @@ mod tests {
 
     #[test]
     fn buffers_are_reused_and_payloads_intact() {
+        let mut copier = HandoffCopier::new();
         let pool = BufferPool::new(2);
-        let a = pool.copy_from_slice(b"first payload");
+        let a = pool.copy_from_slice(b"first payload", &mut copier);
         let first = a.as_ptr();
         assert_eq!(&a[..], b"first payload");
         assert_eq!(pool.idle(), 0);
         drop(a);
         assert_eq!(pool.idle(), 1);
-        let b = pool.copy_from_slice(b"second");
+        let b = pool.copy_from_slice(b"second", &mut copier);
         assert_eq!(b.as_ptr(), first, "the returned buffer is reused");
         assert_eq!(&b[..], b"second");
         assert_eq!(pool.idle(), 0);
@@ -119,8 +124,9 @@ mod tests {
 
     #[test]
     fn the_pool_stays_bounded() {
+        let mut copier = HandoffCopier::new();
         let pool = BufferPool::new(3);
-        let held: Vec<Bytes> = (0..10u8).map(|i| pool.copy_from_slice(&[i; 100])).collect();
+        let held: Vec<Bytes> = (0..10u8).map(|i| pool.copy_from_slice(&[i; 100], &mut copier)).collect();
         for (i, b) in held.iter().enumerate() {
             assert_eq!(&b[..], &[i as u8; 100][..]);
         }
@@ -130,14 +136,15 @@ mod tests {
 
     #[test]
     fn a_too_small_buffer_is_replaced() {
+        let mut copier = HandoffCopier::new();
         let pool = BufferPool::new(1);
-        drop(pool.copy_from_slice(&[1; 10]));
+        drop(pool.copy_from_slice(&[1; 10], &mut copier));
         let big: Vec<u8> = (0..5000u32).map(|i| i as u8).collect();
-        let b = pool.copy_from_slice(&big);
+        let b = pool.copy_from_slice(&big, &mut copier);
         assert_eq!(&b[..], &big[..]);
         assert_eq!(pool.idle(), 0, "the small buffer was freed, not kept");
         drop(b);
-        let again = pool.copy_from_slice(&[7; 10]);
+        let again = pool.copy_from_slice(&[7; 10], &mut copier);
         assert_eq!(&again[..], &[7; 10][..]);
         assert_eq!(pool.idle(), 0, "the large buffer serves the small payload");
     }

@@ -10,11 +10,16 @@
 //! good one. [`HandoffCopier`] therefore times both kinds and uses the faster one per size class,
 //! trying the other one again every [`EXPLORE_EVERY`] copies so that it follows the host.
 //!
+//! Setting `COGMAP_HANDOFF` to `cached` or `streaming` fixes the kind instead, for comparisons.
+//!
 //! Streaming stores are SSE2, which every x86-64 processor has, so no feature detection is needed;
 //! elsewhere every copy is a plain one.
 
 use std::mem::MaybeUninit;
 use std::time::Instant;
+
+/// Environment variable that fixes the copy kind (`cached` or `streaming`; anything else adapts).
+pub const KIND_ENV: &str = "COGMAP_HANDOFF";
 
 /// Copies below this many bytes stay in the caches and always use plain stores.
 pub const MIN_STREAMING_BYTES: usize = 64 << 10;
@@ -112,14 +117,24 @@ impl KindChooser {
 #[derive(Clone, Debug, Default)]
 pub struct HandoffCopier {
     chooser: KindChooser,
+    fixed: Option<CopyKind>,
     streamed: u64,
     timed: u64,
 }
 
 impl HandoffCopier {
-    /// A copier that has timed nothing yet.
+    /// A copier that has timed nothing yet, or one of a fixed kind if [`KIND_ENV`] says so.
     pub fn new() -> HandoffCopier {
-        HandoffCopier::default()
+        let fixed = match std::env::var(KIND_ENV).as_deref() {
+            Ok("cached") => Some(CopyKind::Cached),
+            Ok("streaming") => Some(CopyKind::Streaming),
+            Ok("" | "adaptive") | Err(_) => None,
+            Ok(other) => {
+                tracing::warn!("{KIND_ENV}={other:?} is neither cached nor streaming; timing both");
+                None
+            }
+        };
+        HandoffCopier { fixed, ..HandoffCopier::default() }
     }
 
     /// Copies `src` into `dst`, initialising all of it.
@@ -128,7 +143,7 @@ impl HandoffCopier {
     /// If the two lengths differ (as `copy_from_slice` does).
     pub fn copy(&mut self, dst: &mut [MaybeUninit<u8>], src: &[u8]) {
         assert_eq!(dst.len(), src.len(), "a hand-off copy needs equal lengths");
-        let kind = self.chooser.choose(src.len());
+        let kind = self.fixed.unwrap_or_else(|| self.chooser.choose(src.len()));
         if class_of(src.len()).is_none() {
             dst.write_copy_of_slice(src);
             return;

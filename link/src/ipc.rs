@@ -54,13 +54,13 @@ use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as RrFactory;
 
-use crate::handoff::HandoffCopier;
 use crate::pool::BufferPool;
 use crate::queue::PushError;
 use crate::{
     Bytes, CHUNK_HEADER_LEN, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES,
     LinkError, Reconnect, WeightPublisher, WeightSource, Weights,
 };
+use cogmap_handoff::HandoffCopier;
 
 /// The iceoryx2 flavour of every port here (thread-safe, so ports are `Send`).
 type Svc = ipc_threadsafe::Service;

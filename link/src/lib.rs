@@ -19,7 +19,6 @@
 
 pub mod bench;
 pub mod grpc;
-pub mod handoff;
 pub mod ipc;
 pub mod pool;
 mod queue;

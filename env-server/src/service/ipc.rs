@@ -63,6 +63,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use cogmap_handoff::{HandoffCopier, Parts};
 use cogmap_proto::v1 as pb;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::client::Client;
@@ -272,8 +273,9 @@ impl Reply {
 
     /// Writes the reply into `out`, which must be exactly `encoded_len()` bytes long; every byte
     /// of `out` is initialised afterwards.
-    fn encode(&self, out: &mut [MaybeUninit<u8>]) {
-        let mut w = Writer { out, pos: 0 };
+    fn encode(&self, out: &mut [MaybeUninit<u8>], copier: &mut HandoffCopier) {
+        let total = out.len();
+        let mut w = Writer { out, pos: 0, parts: copier.parts(total) };
         let (kind, code, count) = match self {
             Reply::Observations(obs) | Reply::Created(obs) => (KIND_OBSERVATIONS, 0, obs.len()),
             Reply::Closed(n) => (KIND_CLOSED, 0, *n),
@@ -295,7 +297,7 @@ impl Reply {
     }
 }
 
-fn encode_record(w: &mut Writer<'_>, o: &Observation) {
+fn encode_record(w: &mut Writer<'_, '_>, o: &Observation) {
     let flags = (if o.done { FLAG_DONE } else { 0 })
         | (if o.success { FLAG_SUCCESS } else { 0 })
         | (if o.collision { FLAG_COLLISION } else { 0 });
@@ -329,16 +331,17 @@ fn encode_record(w: &mut Writer<'_>, o: &Observation) {
     w.bytes(&o.target_mask);
 }
 
-/// Sequential writer into uninitialised memory.
-struct Writer<'a> {
+/// Sequential writer into uninitialised memory; the response is one hand-off copy in parts.
+struct Writer<'a, 'c> {
     out: &'a mut [MaybeUninit<u8>],
     pos: usize,
+    parts: Parts<'c>,
 }
 
-impl Writer<'_> {
+impl Writer<'_, '_> {
     fn bytes(&mut self, b: &[u8]) {
         let end = self.pos + b.len();
-        self.out[self.pos..end].write_copy_of_slice(b);
+        self.parts.copy(&mut self.out[self.pos..end], b);
         self.pos = end;
     }
 
@@ -374,6 +377,7 @@ impl Writer<'_> {
         for b in &mut self.out[self.pos..] {
             b.write(0);
         }
+        self.parts.finish();
     }
 }
 
@@ -745,8 +749,13 @@ pub fn serve_ipc_with(
     let notifier = wake_clients.notifier_builder().create().map_err(ice("create the server's notifier"))?;
     tracing::info!(service = service_name, "iceoryx2 env service ready");
 
-    let mut state =
-        ServerState { pool, owners: BTreeMap::new(), config: config.clone(), service_name: service_name.to_string() };
+    let mut state = ServerState {
+        pool,
+        owners: BTreeMap::new(),
+        config: config.clone(),
+        service_name: service_name.to_string(),
+        copier: HandoffCopier::new(),
+    };
     let mut next_housekeeping = Instant::now() + config.housekeeping;
     while !shutdown.load(Ordering::Acquire) {
         let served = state.serve_pending(&server, &notifier);
@@ -776,6 +785,8 @@ struct ServerState {
     owners: BTreeMap<UniqueClientId, u64>,
     config: IpcServerConfig,
     service_name: String,
+    /// Writes the responses (observation batches are megabytes into memory the client read last).
+    copier: HandoffCopier,
 }
 
 impl ServerState {
@@ -812,10 +823,11 @@ impl ServerState {
                 Reply::Created(obs) => obs.iter().map(|o| o.env_id).collect(),
                 _ => Vec::new(),
             };
-            let delivered = send_reply(&active, reply, self.config.max_response_bytes).unwrap_or_else(|e| {
-                tracing::warn!("iceoryx2 response to a client failed: {e}");
-                false
-            });
+            let delivered = send_reply(&active, reply, self.config.max_response_bytes, &mut self.copier)
+                .unwrap_or_else(|e| {
+                    tracing::warn!("iceoryx2 response to a client failed: {e}");
+                    false
+                });
             if !delivered && !created.is_empty() {
                 self.pool.close(&created);
             }
@@ -905,6 +917,7 @@ fn send_reply(
     active: &iceoryx2::active_request::ActiveRequest<Svc, [u8], (), [u8], ()>,
     reply: Reply,
     max_bytes: usize,
+    copier: &mut HandoffCopier,
 ) -> Result<bool, String> {
     let len = reply.encoded_len();
     let reply = match reply.check_fields() {
@@ -916,14 +929,14 @@ fn send_reply(
         Ok(()) => reply,
     };
     let is_error = matches!(reply, Reply::Error(..));
-    match write_and_send(active, &reply) {
+    match write_and_send(active, &reply, copier) {
         Ok(()) => Ok(!is_error),
         Err(e) if !is_error => {
             let fallback = Reply::Error(
                 ErrorCode::ResourceExhausted,
                 format!("unable to deliver a response of {len} bytes through shared memory: {e}"),
             );
-            write_and_send(active, &fallback).map(|()| false)
+            write_and_send(active, &fallback, copier).map(|()| false)
         }
         Err(e) => Err(e),
     }
@@ -932,10 +945,11 @@ fn send_reply(
 fn write_and_send(
     active: &iceoryx2::active_request::ActiveRequest<Svc, [u8], (), [u8], ()>,
     reply: &Reply,
+    copier: &mut HandoffCopier,
 ) -> Result<(), String> {
     let len = reply.encoded_len();
     let mut sample = active.loan_slice_uninit(len).map_err(|e| format!("loan of {len} bytes: {e:?}"))?;
-    reply.encode(sample.payload_mut());
+    reply.encode(sample.payload_mut(), copier);
     // SAFETY: `Reply::encode` initialises every byte of the slice (`Writer::finish`).
     let sample = unsafe { sample.assume_init() };
     sample.send().map_err(|e| format!("send: {e:?}"))
@@ -1305,7 +1319,7 @@ mod tests {
     fn encode_to_vec(reply: &Reply) -> Vec<u8> {
         let len = reply.encoded_len();
         let mut out = vec![MaybeUninit::new(0xAAu8); len];
-        reply.encode(&mut out);
+        reply.encode(&mut out, &mut HandoffCopier::new());
         // SAFETY: every element was initialised by `vec!` above.
         out.into_iter().map(|b| unsafe { b.assume_init() }).collect()
     }

@@ -1,5 +1,5 @@
-//! Large copies into memory that another core reads next (shared-memory chunks and weights, the
-//! intake's pooled buffers).
+//! Large copies into memory that another core reads next: trajectory chunks and weights in
+//! shared memory, the learner intake's pooled buffers, the env-server's observation responses.
 //!
 //! Such a copy writes cache lines that the other core last read, so every line costs a
 //! read-for-ownership that has to invalidate the other core's copy. On the reference host (two
@@ -33,6 +33,8 @@ const CLIP: f64 = 3.0;
 /// Streaming must be this much faster to be chosen: a cached copy also leaves the data in the
 /// caches, which the reader and the next copy may profit from, and a near tie flips on noise.
 const MARGIN: f64 = 1.25;
+/// Parts of a [`Parts`] copy up to this many bytes (headers, single fields) use plain stores.
+const SMALL_PART: usize = 256;
 /// Size classes by powers of two from [`MIN_STREAMING_BYTES`]; the last one holds every larger size.
 const CLASSES: usize = 8;
 
@@ -150,8 +152,19 @@ impl HandoffCopier {
         }
         let start = Instant::now();
         copy_with(kind, dst, src);
-        let nanos = u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX);
-        self.chooser.record(kind, src.len(), nanos);
+        self.recorded(kind, src.len(), nanos_since(start));
+    }
+
+    /// Starts a copy of `total` bytes written in several parts (a response written field by
+    /// field), decided and timed as one copy of that size.
+    pub fn parts(&mut self, total: usize) -> Parts<'_> {
+        let kind = self.fixed.unwrap_or_else(|| self.chooser.choose(total));
+        let start = class_of(total).map(|_| Instant::now());
+        Parts { copier: self, kind, total, start, closed: false }
+    }
+
+    fn recorded(&mut self, kind: CopyKind, len: usize, nanos: u64) {
+        self.chooser.record(kind, len, nanos);
         self.timed += 1;
         if kind == CopyKind::Streaming {
             self.streamed += 1;
@@ -165,6 +178,72 @@ impl HandoffCopier {
     }
 }
 
+fn nanos_since(start: Instant) -> u64 {
+    u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// A copy in parts (see [`HandoffCopier::parts`]). [`Parts::finish`] must come before the memory
+/// is handed to the other side: it orders streaming stores before later stores. Dropping it
+/// finishes it too.
+pub struct Parts<'a> {
+    copier: &'a mut HandoffCopier,
+    kind: CopyKind,
+    total: usize,
+    start: Option<Instant>,
+    closed: bool,
+}
+
+impl std::fmt::Debug for Parts<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Parts").field("kind", &self.kind).field("total", &self.total).finish()
+    }
+}
+
+impl Parts<'_> {
+    /// The kind this copy uses.
+    pub fn kind(&self) -> CopyKind {
+        self.kind
+    }
+
+    /// Copies one part.
+    ///
+    /// # Panics
+    /// If the two lengths differ.
+    pub fn copy(&mut self, dst: &mut [MaybeUninit<u8>], src: &[u8]) {
+        assert_eq!(dst.len(), src.len(), "a hand-off copy needs equal lengths");
+        if self.kind == CopyKind::Streaming && src.len() > SMALL_PART {
+            stream_unfenced(dst, src);
+        } else {
+            dst.write_copy_of_slice(src);
+        }
+    }
+
+    /// Makes every part visible to other cores (before the stores that follow) and records the
+    /// copy's time.
+    pub fn finish(mut self) {
+        self.close();
+    }
+
+    fn close(&mut self) {
+        if std::mem::replace(&mut self.closed, true) {
+            return;
+        }
+        if self.kind == CopyKind::Streaming {
+            fence();
+        }
+        if let Some(start) = self.start {
+            let nanos = nanos_since(start);
+            self.copier.recorded(self.kind, self.total, nanos);
+        }
+    }
+}
+
+impl Drop for Parts<'_> {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
 /// Copies `src` into `dst` (equal lengths) with stores of `kind`.
 ///
 /// # Panics
@@ -175,13 +254,17 @@ pub fn copy_with(kind: CopyKind, dst: &mut [MaybeUninit<u8>], src: &[u8]) {
         CopyKind::Cached => {
             dst.write_copy_of_slice(src);
         }
-        CopyKind::Streaming => stream(dst, src),
+        CopyKind::Streaming => {
+            stream_unfenced(dst, src);
+            fence();
+        }
     }
 }
 
+/// Streams `src` into `dst` (equal lengths); the stores are not ordered until a [`fence`].
 #[cfg(target_arch = "x86_64")]
-fn stream(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
-    use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_sfence, _mm_stream_si128};
+fn stream_unfenced(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
+    use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
     let len = src.len();
     // plain stores up to the first cache-line boundary, whole lines streamed, plain stores after
     let head = dst.as_ptr().align_offset(64).min(len);
@@ -207,16 +290,23 @@ fn stream(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
         i += 64;
     }
     dst[body_end..].write_copy_of_slice(&src[body_end..]);
-    // streaming stores are weakly ordered: make them visible before the store that publishes the
-    // buffer to the other core
+}
+
+/// Orders earlier streaming stores before later stores: they are weakly ordered, and the store
+/// that publishes the buffer to the other core must not overtake them.
+#[cfg(target_arch = "x86_64")]
+fn fence() {
     // SAFETY: SSE2 is part of x86-64.
-    unsafe { _mm_sfence() };
+    unsafe { std::arch::x86_64::_mm_sfence() };
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn stream(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
+fn stream_unfenced(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
     dst.write_copy_of_slice(src);
 }
+
+#[cfg(not(target_arch = "x86_64"))]
+fn fence() {}
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
@@ -259,6 +349,30 @@ mod tests {
                 unsafe { dst.set_len(len) };
                 assert_eq!(dst, src);
             }
+        }
+    }
+
+    #[test]
+    fn a_copy_in_parts_writes_every_part_and_counts_as_one_copy() {
+        let mut copier = HandoffCopier::new();
+        let src = pattern(3 * MIN_STREAMING_BYTES, 3);
+        // a field, a large part, a small part, a large part: the same bytes for either kind
+        let cuts = [0, 4, 100_000, 100_010, src.len()];
+        for _ in 0..4 {
+            let mut dst = Vec::with_capacity(src.len());
+            let mut parts = copier.parts(src.len());
+            let out = &mut dst.spare_capacity_mut()[..src.len()];
+            for w in cuts.windows(2) {
+                parts.copy(&mut out[w[0]..w[1]], &src[w[0]..w[1]]);
+            }
+            parts.finish();
+            // SAFETY: the parts initialised every byte.
+            unsafe { dst.set_len(src.len()) };
+            assert_eq!(dst, src);
+        }
+        assert_eq!(copier.timed, 4);
+        if cfg!(target_arch = "x86_64") && std::env::var_os(KIND_ENV).is_none() {
+            assert!(copier.streamed >= 1, "the first two copies try both kinds");
         }
     }
 

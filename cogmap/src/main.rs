@@ -49,6 +49,14 @@ fn main() -> anyhow::Result<()> {
         // SAFETY: nothing else runs yet (first statement of main, before any thread starts).
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
+    // candle asks for its thread count on every matrix product; unless RAYON_NUM_THREADS is set,
+    // it counts physical cores by parsing /proc/cpuinfo each time (the learner did it ~225 times a
+    // second, 2% of the machine). Setting it to rayon's own default keeps every pool as it was.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let threads = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+        // SAFETY: as above, no other thread exists yet.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

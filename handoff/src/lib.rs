@@ -144,23 +144,18 @@ impl HandoffCopier {
     /// # Panics
     /// If the two lengths differ (as `copy_from_slice` does).
     pub fn copy(&mut self, dst: &mut [MaybeUninit<u8>], src: &[u8]) {
-        assert_eq!(dst.len(), src.len(), "a hand-off copy needs equal lengths");
-        let kind = self.fixed.unwrap_or_else(|| self.chooser.choose(src.len()));
-        if class_of(src.len()).is_none() {
-            dst.write_copy_of_slice(src);
-            return;
-        }
-        let start = Instant::now();
-        copy_with(kind, dst, src);
-        self.recorded(kind, src.len(), nanos_since(start));
+        self.parts(src.len()).copy(dst, src);
     }
 
     /// Starts a copy of `total` bytes written in several parts (a response written field by
-    /// field), decided and timed as one copy of that size.
+    /// field), decided and timed as one copy of that size. Below [`MIN_STREAMING_BYTES`] it is a
+    /// plain, untimed copy whatever the kind.
     pub fn parts(&mut self, total: usize) -> Parts<'_> {
-        let kind = self.fixed.unwrap_or_else(|| self.chooser.choose(total));
-        let start = class_of(total).map(|_| Instant::now());
-        Parts { copier: self, kind, total, start, closed: false }
+        let (kind, start) = match class_of(total) {
+            None => (CopyKind::Cached, None),
+            Some(_) => (self.fixed.unwrap_or_else(|| self.chooser.choose(total)), Some(Instant::now())),
+        };
+        Parts { copier: self, kind, total, start }
     }
 
     fn recorded(&mut self, kind: CopyKind, len: usize, nanos: u64) {
@@ -182,15 +177,13 @@ fn nanos_since(start: Instant) -> u64 {
     u64::try_from(start.elapsed().as_nanos()).unwrap_or(u64::MAX)
 }
 
-/// A copy in parts (see [`HandoffCopier::parts`]). [`Parts::finish`] must come before the memory
-/// is handed to the other side: it orders streaming stores before later stores. Dropping it
-/// finishes it too.
+/// A copy in parts (see [`HandoffCopier::parts`]). It must be finished (or dropped) before the
+/// memory is handed to the other side: that orders streaming stores before later stores.
 pub struct Parts<'a> {
     copier: &'a mut HandoffCopier,
     kind: CopyKind,
     total: usize,
     start: Option<Instant>,
-    closed: bool,
 }
 
 impl std::fmt::Debug for Parts<'_> {
@@ -200,11 +193,6 @@ impl std::fmt::Debug for Parts<'_> {
 }
 
 impl Parts<'_> {
-    /// The kind this copy uses.
-    pub fn kind(&self) -> CopyKind {
-        self.kind
-    }
-
     /// Copies one part.
     ///
     /// # Panics
@@ -219,15 +207,12 @@ impl Parts<'_> {
     }
 
     /// Makes every part visible to other cores (before the stores that follow) and records the
-    /// copy's time.
-    pub fn finish(mut self) {
-        self.close();
-    }
+    /// copy's time; the same as dropping it, said where it matters.
+    pub fn finish(self) {}
+}
 
-    fn close(&mut self) {
-        if std::mem::replace(&mut self.closed, true) {
-            return;
-        }
+impl Drop for Parts<'_> {
+    fn drop(&mut self) {
         if self.kind == CopyKind::Streaming {
             fence();
         }
@@ -235,12 +220,6 @@ impl Parts<'_> {
             let nanos = nanos_since(start);
             self.copier.recorded(self.kind, self.total, nanos);
         }
-    }
-}
-
-impl Drop for Parts<'_> {
-    fn drop(&mut self) {
-        self.close();
     }
 }
 

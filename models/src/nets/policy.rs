@@ -210,11 +210,11 @@ impl Policy {
             batch = Some(b);
             let mut x = plane.clone();
             for layer in tower {
-                x = layer.forward(&x)?.relu()?;
+                x = crate::ops::relu(&layer.forward(&x)?)?;
             }
             feats.push(x.flatten_from(1)?);
         }
-        let h = self.fc.forward(&Tensor::cat(&feats, 1)?)?.relu()?;
+        let h = crate::ops::relu(&self.fc.forward(&Tensor::cat(&feats, 1)?)?)?;
         Ok(PolicyOutput { logits: self.actor.forward(&h)?, value: self.critic.forward(&h)?.squeeze(1)? })
     }
 }

@@ -126,36 +126,106 @@ impl Geom {
     }
 }
 
+/// Where every entry of a geometry's im2col matrix comes from. For every kernel row (`ys`) and
+/// column (`xs`): the output positions `lo..hi` whose input position lies inside the image, and
+/// the input position of output `lo` (for rows, its offset; for columns, its index); computed
+/// once per call, since the divisions of `Geom::valid` cost more than the copying for small
+/// images. For narrow outputs (`table`) also the source of every entry (`NONE` for padding): rows
+/// of a few pixels copy slower, slice by slice, than one gather over the table.
+struct Taps {
+    ys: Vec<(usize, usize, isize)>,
+    xs: Vec<(usize, usize, usize)>,
+    table: Option<Vec<u32>>,
+}
+
+/// The `Taps::table` entry of a padding tap.
+const NONE: u32 = u32::MAX;
+
+/// Output widths below which `Taps` builds its table.
+const TABLE_WIDTH: usize = 16;
+
+impl Taps {
+    fn new(g: &Geom) -> Taps {
+        let ys: Vec<_> = (0..g.kh)
+            .map(|ki| {
+                let dy = (ki * g.dil) as isize - g.pad as isize;
+                let (lo, hi) = g.valid(dy, g.h, g.oh);
+                (lo, hi, dy)
+            })
+            .collect();
+        let xs: Vec<_> = (0..g.kw)
+            .map(|kj| {
+                let dx = (kj * g.dil) as isize - g.pad as isize;
+                let (lo, hi) = g.valid(dx, g.w, g.ow);
+                // an empty range never reads its index
+                let ix0 = if hi > lo { ((lo * g.stride) as isize + dx) as usize } else { 0 };
+                (lo, hi, ix0)
+            })
+            .collect();
+        let fits = g.c * g.h * g.w < NONE as usize;
+        let table = (g.ow < TABLE_WIDTH && fits).then(|| {
+            let mut t = Vec::with_capacity(g.c * g.kh * g.kw * g.p());
+            for c in 0..g.c {
+                for &(y_lo, y_hi, dy) in &ys {
+                    for &(x_lo, x_hi, ix0) in &xs {
+                        for oy in 0..g.oh {
+                            for ox in 0..g.ow {
+                                let inside = (y_lo..y_hi).contains(&oy) && (x_lo..x_hi).contains(&ox);
+                                t.push(if inside {
+                                    ((c * g.h + oy * g.stride).wrapping_add_signed(dy) * g.w
+                                        + ix0
+                                        + (ox - x_lo) * g.stride) as u32
+                                } else {
+                                    NONE
+                                });
+                            }
+                        }
+                    }
+                }
+            }
+            t
+        });
+        Taps { ys, xs, table }
+    }
+}
+
 /// Unfolds one image `x` (C x H x W) into `cols` ((C*kh*kw) x (OH*OW)).
-fn im2col(g: &Geom, x: &[f32], cols: &mut [f32]) {
-    let (h, w, oh, ow, p) = (g.h, g.w, g.oh, g.ow, g.p());
+fn im2col(g: &Geom, taps: &Taps, x: &[f32], cols: &mut [f32]) {
+    if let Some(table) = &taps.table {
+        for (d, &i) in cols.iter_mut().zip(table) {
+            // branch-free: padding reads entry 0 and keeps zero
+            let inside = (i as usize) < x.len();
+            let v = x[if inside { i as usize } else { 0 }];
+            *d = if inside { v } else { 0.0 };
+        }
+        return;
+    }
+    let (h, w, ow, p) = (g.h, g.w, g.ow, g.p());
     for c in 0..g.c {
         let xc = &x[c * h * w..(c + 1) * h * w];
-        for ki in 0..g.kh {
-            let dy = (ki * g.dil) as isize - g.pad as isize;
-            let (y_lo, y_hi) = g.valid(dy, h, oh);
-            for kj in 0..g.kw {
-                let dx = (kj * g.dil) as isize - g.pad as isize;
-                let (x_lo, x_hi) = g.valid(dx, w, ow);
+        for (ki, &(y_lo, y_hi, dy)) in taps.ys.iter().enumerate() {
+            for (kj, &(x_lo, x_hi, ix0)) in taps.xs.iter().enumerate() {
                 let row = (c * g.kh + ki) * g.kw + kj;
                 let dst = &mut cols[row * p..(row + 1) * p];
                 dst[..y_lo * ow].fill(0.0);
                 dst[y_hi * ow..].fill(0.0);
-                for oy in y_lo..y_hi {
-                    let iy = (oy * g.stride) as isize + dy;
-                    let xrow = &xc[iy as usize * w..(iy as usize + 1) * w];
-                    let drow = &mut dst[oy * ow..(oy + 1) * ow];
+                if x_hi <= x_lo {
+                    // every tap of this kernel column falls in the padding
+                    dst[y_lo * ow..y_hi * ow].fill(0.0);
+                    continue;
+                }
+                let len = x_hi - x_lo;
+                for (oy, drow) in dst[y_lo * ow..y_hi * ow].chunks_exact_mut(ow).enumerate() {
+                    let iy = (((y_lo + oy) * g.stride) as isize + dy) as usize;
+                    let xrow = &xc[iy * w + ix0..(iy + 1) * w];
                     drow[..x_lo].fill(0.0);
                     drow[x_hi..].fill(0.0);
-                    if x_hi <= x_lo {
-                        // every tap of this kernel column falls in the padding
-                    } else if g.stride == 1 {
-                        let ix0 = (x_lo as isize + dx) as usize;
-                        drow[x_lo..x_hi].copy_from_slice(&xrow[ix0..ix0 + (x_hi - x_lo)]);
+                    let drow = &mut drow[x_lo..x_hi];
+                    if g.stride == 1 {
+                        drow.copy_from_slice(&xrow[..len]);
                     } else {
-                        let ix0 = ((x_lo * g.stride) as isize + dx) as usize;
-                        for (d, &v) in drow[x_lo..x_hi].iter_mut().zip(xrow[ix0..].iter().step_by(g.stride)) {
-                            *d = v;
+                        for (d, v) in drow.iter_mut().zip(xrow.iter().step_by(g.stride)) {
+                            *d = *v;
                         }
                     }
                 }
@@ -165,33 +235,38 @@ fn im2col(g: &Geom, x: &[f32], cols: &mut [f32]) {
 }
 
 /// Folds `cols` ((C*kh*kw) x (OH*OW)) back into one image `x` (C x H x W), adding overlapping taps.
-fn col2im(g: &Geom, cols: &[f32], x: &mut [f32]) {
-    let (h, w, oh, ow, p) = (g.h, g.w, g.oh, g.ow, g.p());
+fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [f32]) {
     x.fill(0.0);
+    if let Some(table) = &taps.table {
+        for (&s, &i) in cols.iter().zip(table) {
+            if let Some(d) = x.get_mut(i as usize) {
+                *d += s;
+            }
+        }
+        return;
+    }
+    let (h, w, ow, p) = (g.h, g.w, g.ow, g.p());
     for c in 0..g.c {
         let xc = &mut x[c * h * w..(c + 1) * h * w];
-        for ki in 0..g.kh {
-            let dy = (ki * g.dil) as isize - g.pad as isize;
-            let (y_lo, y_hi) = g.valid(dy, h, oh);
-            for kj in 0..g.kw {
-                let dx = (kj * g.dil) as isize - g.pad as isize;
-                let (x_lo, x_hi) = g.valid(dx, w, ow);
+        for (ki, &(y_lo, y_hi, dy)) in taps.ys.iter().enumerate() {
+            for (kj, &(x_lo, x_hi, ix0)) in taps.xs.iter().enumerate() {
+                if x_hi <= x_lo {
+                    // every tap of this kernel column falls in the padding
+                    continue;
+                }
                 let row = (c * g.kh + ki) * g.kw + kj;
                 let src = &cols[row * p..(row + 1) * p];
-                for oy in y_lo..y_hi {
-                    let iy = (oy * g.stride) as isize + dy;
-                    let xrow = &mut xc[iy as usize * w..(iy as usize + 1) * w];
-                    let srow = &src[oy * ow..(oy + 1) * ow];
-                    if x_hi <= x_lo {
-                        // every tap of this kernel column falls in the padding
-                    } else if g.stride == 1 {
-                        let ix0 = (x_lo as isize + dx) as usize;
-                        for (d, s) in xrow[ix0..ix0 + (x_hi - x_lo)].iter_mut().zip(&srow[x_lo..x_hi]) {
+                for (oy, srow) in src[y_lo * ow..y_hi * ow].chunks_exact(ow).enumerate() {
+                    let iy = (((y_lo + oy) * g.stride) as isize + dy) as usize;
+                    let xrow = &mut xc[iy * w + ix0..(iy + 1) * w];
+                    let srow = &srow[x_lo..x_hi];
+                    if g.stride == 1 {
+                        for (d, s) in xrow[..srow.len()].iter_mut().zip(srow) {
                             *d += s;
                         }
                     } else {
-                        for (ox, s) in srow.iter().enumerate().take(x_hi).skip(x_lo) {
-                            xrow[((ox * g.stride) as isize + dx) as usize] += s;
+                        for (d, s) in xrow.iter_mut().step_by(g.stride).zip(srow) {
+                            *d += s;
                         }
                     }
                 }
@@ -204,6 +279,7 @@ fn col2im(g: &Geom, cols: &[f32], x: &mut [f32]) {
 /// it also returns the im2col matrices of the whole batch, for the weight gradient.
 fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -> (Vec<f32>, Option<Vec<f32>>) {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let img_cols = if g.pointwise() { 0 } else { g.groups * kg * p };
@@ -226,7 +302,7 @@ fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -
                 xi
             } else {
                 let c = if keep { &mut colbuf[j * img_cols..(j + 1) * img_cols] } else { &mut colbuf[..] };
-                im2col(g, xi, c);
+                im2col(g, &taps, xi, c);
                 c
             };
             if let Some(b) = b {
@@ -254,6 +330,7 @@ fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -
 /// The input gradient on raw buffers: `gy` (N,OC,OH,OW), `w` (OC,C/g,kh,kw) -> (N,C,H,W).
 fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let mut gx = vec![0f32; g.n * img_in];
@@ -278,7 +355,7 @@ fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
                 );
             }
             if !g.pointwise() {
-                col2im(g, &cols, gxi);
+                col2im(g, &taps, &cols, gxi);
             }
         }
     });
@@ -288,6 +365,7 @@ fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
 /// The weight gradient on raw buffers: `x` (N,C,H,W), `gy` (N,OC,OH,OW) -> (OC,C/g,kh,kw).
 fn backward_weight(g: &Geom, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec<f32> {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let chunk = par_chunk_len(g.n);
@@ -305,7 +383,7 @@ fn backward_weight(g: &Geom, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec
                 } else if let Some(k) = kept {
                     &k[i * img_cols..(i + 1) * img_cols]
                 } else {
-                    im2col(g, xi, &mut cols);
+                    im2col(g, &taps, xi, &mut cols);
                     &cols
                 };
                 let gyi = &gy[i * img_out..(i + 1) * img_out];
@@ -600,7 +678,9 @@ mod tests {
     /// (n, c, h, w, oc, k, stride, padding, dilation, groups)
     type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, usize);
 
-    const CASES: [Case; 8] = [
+    /// The last two have outputs at least `TABLE_WIDTH` wide (unfolded row by row); the others
+    /// are unfolded through the table.
+    const CASES: [Case; 10] = [
         (2, 3, 9, 7, 4, 3, 1, 1, 1, 1),
         (3, 4, 10, 10, 6, 3, 2, 1, 1, 1),
         (1, 3, 8, 9, 5, 3, 1, 2, 2, 1),
@@ -609,6 +689,8 @@ mod tests {
         (1, 2, 5, 5, 3, 2, 2, 0, 1, 1),
         (2, 3, 12, 12, 4, 3, 2, 2, 2, 1),
         (5, 8, 16, 16, 16, 3, 2, 1, 1, 1),
+        (2, 3, 20, 18, 4, 3, 1, 1, 1, 1),
+        (2, 2, 41, 37, 3, 3, 2, 1, 1, 1),
     ];
 
     #[test]

@@ -1,4 +1,4 @@
-//! Fast CPU ops as candle custom ops: convolution and pooling with correct, multi-threaded backward passes.
+//! Fast CPU ops as candle custom ops: convolution, pooling and ReLU with correct, multi-threaded backward passes.
 //!
 //! Each op works on contiguous f32 CPU tensors and falls back to candle's own op (or fails with a
 //! clear error) otherwise.
@@ -6,10 +6,12 @@
 pub mod batch_norm;
 pub mod conv2d;
 pub mod pool;
+pub mod relu;
 
 pub use batch_norm::{BatchNorm2d, batch_norm_train};
 pub use conv2d::{Conv2d, Conv2dConfig, conv2d};
 pub use pool::{avg_pool2d, max_pool2d, upsample_nearest2d};
+pub use relu::relu;
 
 use candle_core::{CpuStorage, Layout, Result, bail};
 

@@ -1,13 +1,14 @@
 //! Measures the learner library on this machine: chunk encode/decode throughput, the time of one
-//! learner update (A3C and V-trace) with the default policy, and the size and encode time of a
-//! weight snapshot. Prints one JSON object.
+//! learner update (A3C and V-trace) with the default policy (4 chunks of 20 steps an update), and
+//! the size and encode time of a weight snapshot. Prints one JSON object. With `quick`, the
+//! updates are those of `cogmap train --preset quick` (its small policy, 16 chunks an update).
 //!
-//! `cargo run --release -p cogmap-learner --example learner_bench [-- UPDATES]`
+//! `cargo run --release -p cogmap-learner --example learner_bench [-- UPDATES [quick]]`
 
 use std::time::Instant;
 
 use cogmap_learner::{Chunk, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, Plane, VtraceConfig};
-use cogmap_models::nets::PolicyConfig;
+use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -37,8 +38,22 @@ fn chunk(cfg: &PolicyConfig, steps: usize, sequence: u64, version: u64, rng: &mu
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let updates: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(10);
+    let quick = std::env::args().nth(2).as_deref() == Some("quick");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let policy = PolicyConfig::default();
+    let (policy, per_update) = if quick {
+        // the quick preset's policy (`cogmap::train::Preset::quick`)
+        let p = PolicyConfig {
+            variant: PolicyVariant::Ours,
+            map_size: 16,
+            image_size: 16,
+            tower_channels: vec![16, 16],
+            hidden: 64,
+            ..PolicyConfig::default()
+        };
+        (p, 16)
+    } else {
+        (PolicyConfig::default(), 4)
+    };
 
     // Codec: a 20-step chunk of the default policy's planes (~430 KB) and a ~1 MiB one.
     let mut codec = Vec::new();
@@ -68,13 +83,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }));
     }
 
-    // Updates: 4 chunks of 20 steps (80 frames) per update.
+    // Updates: `per_update` chunks of 20 steps each.
     let mut upd = Vec::new();
     for vtrace in [None, Some(VtraceConfig::default())] {
         let mut l = Learner::new(LearnerConfig { policy: policy.clone(), vtrace, ..LearnerConfig::default() })?;
         let mut seq = 0;
         let mut batch = |l: &Learner, rng: &mut ChaCha8Rng| {
-            (0..4)
+            (0..per_update)
                 .map(|_| {
                     seq += 1;
                     chunk(&policy, 20, seq, l.version(), rng)
@@ -93,8 +108,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let per = total / updates as f64;
         upd.push(serde_json::json!({
-            "vtrace": vtrace.is_some(), "update_ms": per * 1e3, "frames_per_update": 80,
-            "learner_frames_per_sec": 80.0 / per, "updates_per_sec": 1.0 / per,
+            "vtrace": vtrace.is_some(), "update_ms": per * 1e3, "frames_per_update": 20 * per_update,
+            "learner_frames_per_sec": (20 * per_update) as f64 / per, "updates_per_sec": 1.0 / per,
         }));
     }
 

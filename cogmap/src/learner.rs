@@ -25,6 +25,9 @@ use cogmap_link::{ChunkQueue, ChunkSource, LinkError, WeightPublisher};
 
 use crate::train::Preset;
 
+/// Longest wait for the rest of a batch once its first chunk is in (see the serving loop).
+const BATCH_WAIT: Duration = Duration::from_millis(20);
+
 /// Arguments of `cogmap learner`.
 #[derive(Args, Debug)]
 pub struct LearnerArgs {
@@ -360,10 +363,24 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
                 Err(LinkError::Closed) => return Ok(()),
                 Err(e) => return Err(e).context("receiving chunks"),
             }
+            // An actor sends a round's chunks (one per environment) one after another; waiting
+            // briefly for the rest of a round keeps updates at the preset's size when the learner
+            // is faster than the actors, instead of splitting rounds into small, noisy updates.
+            let deadline = Instant::now() + BATCH_WAIT;
             while !batch.is_empty() && batch.len() < preset.batch_chunks {
-                match queue.try_recv() {
-                    Some(c) => batch.push(c),
-                    None => break,
+                if let Some(c) = queue.try_recv() {
+                    batch.push(c);
+                    continue;
+                }
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                match queue.recv_timeout(left) {
+                    Ok(Some(c)) => batch.push(c),
+                    // closed: apply what arrived; the next receive ends the loop
+                    Ok(None) | Err(LinkError::Closed) => break,
+                    Err(e) => return Err(e).context("receiving chunks"),
                 }
             }
             if !batch.is_empty() {

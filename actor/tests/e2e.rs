@@ -8,7 +8,7 @@ use cogmap_env::procgen::Split;
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
 use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::{Learner, LearnerConfig};
-use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::nets::PolicyConfig;
 use cogmap_models::optim::LrSchedule;
 
 /// `Split::Train` house 2: one 6 x 6 m room with three targets (bed, wardrobe, potted plant), small
@@ -33,14 +33,7 @@ const EVAL_EPISODES: usize = 100;
 // (15 to 46 successes).
 #[test]
 fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
-    let policy = PolicyConfig {
-        variant: PolicyVariant::Ours,
-        map_size: 16,
-        image_size: 16,
-        tower_channels: vec![16, 16],
-        hidden: 64,
-        ..PolicyConfig::default()
-    };
+    let policy = PolicyConfig::small();
     let lcfg = LearnerConfig {
         policy: policy.clone(),
         seed: 2,

@@ -106,14 +106,7 @@ impl Preset {
     /// `quick`: ground-truth representations, a small policy, several training houses, new houses
     /// at test; about 10 minutes on 2 cores.
     pub fn quick() -> Preset {
-        let policy = PolicyConfig {
-            variant: PolicyVariant::Ours,
-            map_size: 16,
-            image_size: 16,
-            tower_channels: vec![16, 16],
-            hidden: 64,
-            ..PolicyConfig::default()
-        };
+        let policy = PolicyConfig::small();
         let max_steps = 100;
         Preset {
             name: "quick".into(),

@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use cogmap_learner::{Chunk, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, Plane, VtraceConfig};
-use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::nets::PolicyConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -40,20 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let updates: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(10);
     let quick = std::env::args().nth(2).as_deref() == Some("quick");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let (policy, per_update) = if quick {
-        // the quick preset's policy (`cogmap::train::Preset::quick`)
-        let p = PolicyConfig {
-            variant: PolicyVariant::Ours,
-            map_size: 16,
-            image_size: 16,
-            tower_channels: vec![16, 16],
-            hidden: 64,
-            ..PolicyConfig::default()
-        };
-        (p, 16)
-    } else {
-        (PolicyConfig::default(), 4)
-    };
+    let (policy, per_update) = if quick { (PolicyConfig::small(), 16) } else { (PolicyConfig::default(), 4) };
 
     // Codec: a 20-step chunk of the default policy's planes (~430 KB) and a ~1 MiB one.
     let mut codec = Vec::new();

@@ -71,6 +71,19 @@ impl Default for PolicyConfig {
 }
 
 impl PolicyConfig {
+    /// The small policy of short CPU runs (`cogmap train --preset quick`, the end-to-end test):
+    /// the thesis's inputs at 16 x 16, two 16-channel convolutions per tower, 64 hidden units.
+    pub fn small() -> Self {
+        Self {
+            variant: PolicyVariant::Ours,
+            map_size: 16,
+            image_size: 16,
+            tower_channels: vec![16, 16],
+            hidden: 64,
+            ..Self::default()
+        }
+    }
+
     /// A tiny configuration of `variant` for tests (8 x 8 map, 16 x 16 images).
     pub fn tiny(variant: PolicyVariant) -> Self {
         Self {

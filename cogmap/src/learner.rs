@@ -368,15 +368,8 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
             // is faster than the actors, instead of splitting rounds into small, noisy updates.
             let deadline = Instant::now() + BATCH_WAIT;
             while !batch.is_empty() && batch.len() < preset.batch_chunks {
-                if let Some(c) = queue.try_recv() {
-                    batch.push(c);
-                    continue;
-                }
-                let left = deadline.saturating_duration_since(Instant::now());
-                if left.is_zero() {
-                    break;
-                }
-                match queue.recv_timeout(left) {
+                // past the deadline this still takes what is queued, without waiting
+                match queue.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                     Ok(Some(c)) => batch.push(c),
                     // closed: apply what arrived; the next receive ends the loop
                     Ok(None) | Err(LinkError::Closed) => break,

@@ -11,7 +11,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 use candle_nn::{Init, Module, VarBuilder};
 use rayon::prelude::*;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use super::{cpu_f32, gemm_f32, par_chunk_len};
 
@@ -128,10 +128,11 @@ impl Geom {
 
 /// Where every entry of a geometry's im2col matrix comes from. For every kernel row (`ys`) and
 /// column (`xs`): the output positions `lo..hi` whose input position lies inside the image, and
-/// the input position of output `lo` (for rows, its offset; for columns, its index); computed
-/// once per call, since the divisions of `Geom::valid` cost more than the copying for small
-/// images. For narrow outputs (`table`) also the source of every entry (`NONE` for padding): rows
-/// of a few pixels copy slower, slice by slice, than one gather over the table.
+/// the input position of output `lo` (for rows, its offset; for columns, its index). Built once
+/// per convolution (its forward pass and both gradients share it), since the divisions of
+/// `Geom::valid` cost more than the copying for small images. For narrow outputs (`table`) also
+/// the source of every entry (`NONE` for padding): rows of a few pixels copy slower, slice by
+/// slice, than one gather over the table.
 struct Taps {
     ys: Vec<(usize, usize, isize)>,
     xs: Vec<(usize, usize, usize)>,
@@ -277,9 +278,15 @@ fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [f32]) {
 
 /// The forward pass on raw buffers: `x` (N,C,H,W), `w` (OC,C/g,kh,kw), optional `b` (OC). With `keep_cols`
 /// it also returns the im2col matrices of the whole batch, for the weight gradient.
-fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -> (Vec<f32>, Option<Vec<f32>>) {
+fn forward(
+    g: &Geom,
+    taps: &Taps,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    keep_cols: bool,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
-    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let img_cols = if g.pointwise() { 0 } else { g.groups * kg * p };
@@ -302,7 +309,7 @@ fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -
                 xi
             } else {
                 let c = if keep { &mut colbuf[j * img_cols..(j + 1) * img_cols] } else { &mut colbuf[..] };
-                im2col(g, &taps, xi, c);
+                im2col(g, taps, xi, c);
                 c
             };
             if let Some(b) = b {
@@ -328,9 +335,8 @@ fn forward(g: &Geom, x: &[f32], w: &[f32], b: Option<&[f32]>, keep_cols: bool) -
 }
 
 /// The input gradient on raw buffers: `gy` (N,OC,OH,OW), `w` (OC,C/g,kh,kw) -> (N,C,H,W).
-fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
+fn backward_input(g: &Geom, taps: &Taps, gy: &[f32], w: &[f32]) -> Vec<f32> {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
-    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let mut gx = vec![0f32; g.n * img_in];
@@ -355,7 +361,7 @@ fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
                 );
             }
             if !g.pointwise() {
-                col2im(g, &taps, &cols, gxi);
+                col2im(g, taps, &cols, gxi);
             }
         }
     });
@@ -363,9 +369,8 @@ fn backward_input(g: &Geom, gy: &[f32], w: &[f32]) -> Vec<f32> {
 }
 
 /// The weight gradient on raw buffers: `x` (N,C,H,W), `gy` (N,OC,OH,OW) -> (OC,C/g,kh,kw).
-fn backward_weight(g: &Geom, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec<f32> {
+fn backward_weight(g: &Geom, taps: &Taps, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec<f32> {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
-    let taps = Taps::new(g);
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let chunk = par_chunk_len(g.n);
@@ -383,7 +388,7 @@ fn backward_weight(g: &Geom, x: &[f32], gy: &[f32], kept: Option<&[f32]>) -> Vec
                 } else if let Some(k) = kept {
                     &k[i * img_cols..(i + 1) * img_cols]
                 } else {
-                    im2col(g, &taps, xi, &mut cols);
+                    im2col(g, taps, xi, &mut cols);
                     &cols
                 };
                 let gyi = &gy[i * img_out..(i + 1) * img_out];
@@ -431,6 +436,8 @@ fn backward_bias(g: &Geom, gy: &[f32]) -> Vec<f32> {
 /// gradient, which takes them (once; a second backward pass recomputes them).
 struct Conv2dOp {
     g: Geom,
+    /// The unfold's sources, built once for the forward pass and both gradients.
+    taps: Arc<Taps>,
     keep_cols: bool,
     cols: Mutex<Option<Vec<f32>>>,
 }
@@ -441,7 +448,7 @@ impl Conv2dOp {
     }
 
     fn run(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> (CpuStorage, Shape) {
-        let (y, cols) = forward(&self.g, x, w, b, self.keep_cols);
+        let (y, cols) = forward(&self.g, &self.taps, x, w, b, self.keep_cols);
         if let Ok(mut cell) = self.cols.lock() {
             *cell = cols;
         }
@@ -450,10 +457,14 @@ impl Conv2dOp {
 
     fn grads(&self, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
         let gy = gy.contiguous()?;
-        let gx = if x.track_op() { Some(gy.apply_op2_no_bwd(w, &Conv2dBwdInput { g: self.g })?) } else { None };
+        let gx = if x.track_op() {
+            Some(gy.apply_op2_no_bwd(w, &Conv2dBwdInput { g: self.g, taps: self.taps.clone() })?)
+        } else {
+            None
+        };
         let gw = if w.track_op() {
             let cols = self.cols.lock().ok().and_then(|mut c| c.take());
-            Some(x.apply_op2_no_bwd(&gy, &Conv2dBwdWeight { g: self.g, cols })?)
+            Some(x.apply_op2_no_bwd(&gy, &Conv2dBwdWeight { g: self.g, taps: self.taps.clone(), cols })?)
         } else {
             None
         };
@@ -514,6 +525,7 @@ impl CustomOp3 for Conv2dOp {
 
 struct Conv2dBwdInput {
     g: Geom,
+    taps: Arc<Taps>,
 }
 
 impl CustomOp2 for Conv2dBwdInput {
@@ -525,12 +537,13 @@ impl CustomOp2 for Conv2dBwdInput {
         let gy = cpu_f32(s1, l1, "conv2d output gradient")?;
         let w = cpu_f32(s2, l2, "conv2d kernel")?;
         let g = &self.g;
-        Ok((CpuStorage::F32(backward_input(g, gy, w)), Shape::from((g.n, g.c, g.h, g.w))))
+        Ok((CpuStorage::F32(backward_input(g, &self.taps, gy, w)), Shape::from((g.n, g.c, g.h, g.w))))
     }
 }
 
 struct Conv2dBwdWeight {
     g: Geom,
+    taps: Arc<Taps>,
     cols: Option<Vec<f32>>,
 }
 
@@ -544,7 +557,7 @@ impl CustomOp2 for Conv2dBwdWeight {
         let gy = cpu_f32(s2, l2, "conv2d output gradient")?;
         let g = &self.g;
         Ok((
-            CpuStorage::F32(backward_weight(g, x, gy, self.cols.as_deref())),
+            CpuStorage::F32(backward_weight(g, &self.taps, x, gy, self.cols.as_deref())),
             Shape::from((g.oc, g.c / g.groups, g.kh, g.kw)),
         ))
     }
@@ -584,7 +597,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig) -> 
         };
     }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = Conv2dOp { g, keep_cols: w.track_op(), cols: Mutex::new(None) };
+    let op = Conv2dOp { g, taps: Arc::new(Taps::new(&g)), keep_cols: w.track_op(), cols: Mutex::new(None) };
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
         None => x.apply_op2(&w, op),

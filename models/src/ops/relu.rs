@@ -13,6 +13,11 @@ use super::cpu_f32;
 /// Elements below which a pass runs on the calling thread.
 const PAR_MIN: usize = 1 << 15;
 
+/// `f(a[i])` into a new vector, over rayon's threads for long inputs.
+fn map(a: &[f32], f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
+    if a.len() < PAR_MIN { a.iter().map(|&x| f(x)).collect() } else { a.par_iter().map(|&x| f(x)).collect() }
+}
+
 /// `f(a[i], b[i])` into a new vector, over rayon's threads for long inputs.
 fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     if a.len() < PAR_MIN {
@@ -31,7 +36,7 @@ impl CustomOp1 for Relu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = cpu_f32(s, l, "relu input")?;
-        Ok((CpuStorage::F32(zip_map(x, x, |v, _| v.max(0.0))), l.shape().clone()))
+        Ok((CpuStorage::F32(map(x, |v| v.max(0.0))), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {

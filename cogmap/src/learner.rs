@@ -52,7 +52,7 @@ pub struct LearnerArgs {
     /// Stop once this many frames were learnt from in total.
     #[arg(long)]
     max_frames: Option<u64>,
-    /// Stop after this many seconds of this run.
+    /// Stop after this many seconds of this sitting (a resumed run starts them again).
     #[arg(long)]
     seconds: Option<f64>,
     /// Seconds between checkpoints.
@@ -106,9 +106,10 @@ impl LearnerArgs {
         crate::actor::predictor_paths(self.mapper.clone(), self.segmenter.clone())
     }
 
-    /// Seconds between periodic evaluations (0: off).
+    /// Seconds between periodic evaluations (0: off; by default a tenth of the preset's time
+    /// budget, at most 10 minutes).
     fn eval_every(&self, preset: &Preset) -> f64 {
-        self.eval_every_secs.unwrap_or((preset.seconds as f64 / 10.0).max(1.0))
+        self.eval_every_secs.unwrap_or((preset.seconds as f64 / 10.0).clamp(1.0, 600.0))
     }
 
     fn validate(&self, preset: &Preset) -> Result<()> {
@@ -522,6 +523,8 @@ mod tests {
         let a = learner_args(&["--ipc", "x", "--out", "o", "--preset", "tiny"]);
         assert_eq!((a.vtrace_config(), a.metrics_addr.as_deref()), (None, None));
         assert_eq!(a.eval_every(&preset), preset.seconds as f64 / 10.0, "a tenth of the preset's time by default");
+        let long = Preset { seconds: 24 * 3600, ..preset.clone() };
+        assert_eq!(a.eval_every(&long), 600.0, "at most every 10 minutes");
         let a =
             learner_args(&["--ipc", "x", "--out", "o", "--vtrace", "--vtrace-c-bar", "0.5", "--eval-every-secs", "0"]);
         assert_eq!(a.vtrace_config(), Some(VtraceConfig { rho_bar: 1.0, c_bar: 0.5 }));

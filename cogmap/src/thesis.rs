@@ -39,6 +39,9 @@ use crate::train::{EvalGroup, Preset, Representation, Summary, TrainArgs, train_
 pub const SETTING1_TARGETS: usize = 6;
 /// Setting 1's house must have at least this many usable targets, so that some are new at test.
 const SETTING1_MIN_TARGETS: usize = SETTING1_TARGETS + 3;
+/// Frames each run of the full study trains on.
+pub const FULL_FRAMES: u64 = 8_000_000;
+
 /// Training houses of setting 2 (the thesis's 4).
 pub const SETTING2_HOUSES: u64 = 4;
 /// Training houses searched, in index order, for setting 1's house.
@@ -145,8 +148,8 @@ impl ThesisRun {
     }
 }
 
-/// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 2 hours of
-/// training per run; the learner's settings are `quick`'s.
+/// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 8 M frames of
+/// training per run (about 2 hours on 2 cores); the learner's settings are `quick`'s.
 fn full_base() -> Preset {
     let quick = Preset::quick();
     // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.
@@ -156,7 +159,9 @@ fn full_base() -> Preset {
         learner: LearnerConfig { policy, ..quick.learner },
         episode: EpisodeConfig { max_steps, min_distance: 5, ..EpisodeConfig::default() },
         train_houses: 1,
-        seconds: 7200,
+        max_frames: Some(FULL_FRAMES),
+        // Only bounds a hung sitting: the frame budget ends the run.
+        seconds: 24 * 3600,
         eval: EvalConfig { episodes_per_house: 4, max_steps, ..quick.eval },
         evals: Vec::new(),
         ..quick
@@ -177,6 +182,7 @@ fn tiny_base() -> Preset {
         chunk_steps: tiny.chunk_steps,
         batch_chunks: tiny.batch_chunks,
         seconds: tiny.seconds,
+        max_frames: None,
         eval: EvalConfig { max_steps, episodes_per_house: 2, ..full.eval },
         ..full
     }
@@ -416,6 +422,15 @@ mod tests {
         }
         assert_eq!(Study::by_name("thesis-tiny"), Some(Study { tiny: true }));
         assert!(Study::by_name("thesis-s1-gt").is_none());
+    }
+
+    #[test]
+    fn full_runs_train_on_a_frame_budget_and_tiny_ones_on_seconds() {
+        // frames, counted across resumes: a run stopped and resumed trains as much as one that was not
+        let full = full_base();
+        assert_eq!(full.max_frames, Some(FULL_FRAMES));
+        assert!(full.seconds >= 12 * 3600, "the time cap must not end a run before its frames");
+        assert_eq!(tiny_base().max_frames, None);
     }
 
     #[test]

@@ -73,8 +73,12 @@ pub struct Preset {
     pub chunk_steps: usize,
     /// Chunks the learner takes per update at most.
     pub batch_chunks: usize,
-    /// Training time budget (seconds) of `cogmap train`.
+    /// Training time budget (seconds) of one sitting of `cogmap train`.
     pub seconds: u64,
+    /// Frame budget: training stops once the learner has learnt from this many frames, counted
+    /// across resumes (so a run stopped and resumed trains as long as one that was not, whatever
+    /// the machine's load); `seconds` then only bounds a sitting.
+    pub max_frames: Option<u64>,
     /// Actors `cogmap train` starts by default.
     pub actors: usize,
     /// How episodes are evaluated (the learner's periodic evaluation on validation houses, and
@@ -126,6 +130,7 @@ impl Preset {
             chunk_steps: 20,
             batch_chunks: 16,
             seconds: 600,
+            max_frames: None,
             actors: 1,
             eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
             evals: vec![new_houses(5, 20)],
@@ -198,6 +203,10 @@ pub struct TrainArgs {
     /// Stop training once the learner has done this many updates, even before the time budget.
     #[arg(long)]
     pub max_updates: Option<u64>,
+    /// Stop training once the learner has learnt from this many frames in total, counted across
+    /// resumes (default: the preset's frame budget, if it has one).
+    #[arg(long)]
+    pub max_frames: Option<u64>,
     /// Seed of the actors' sampling.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -263,7 +272,7 @@ pub struct Summary {
     pub total_frames: u64,
     /// Updates the learner applied.
     pub total_updates: u64,
-    /// Seconds of training.
+    /// Seconds of training (of the last sitting, when the run was resumed).
     pub train_seconds: f64,
     /// Seconds of the whole run, evaluation included.
     pub wall_seconds: f64,
@@ -482,6 +491,9 @@ pub fn train_once(
     ]);
     if let Some(n) = args.max_updates {
         learner_args.extend(["--max-updates".into(), n.to_string()]);
+    }
+    if let Some(n) = args.max_frames.or(preset.max_frames) {
+        learner_args.extend(["--max-frames".into(), n.to_string()]);
     }
     learner_args.extend(predicted_flags.iter().cloned());
     if resume {

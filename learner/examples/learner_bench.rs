@@ -1,9 +1,10 @@
 //! Measures the learner library on this machine: chunk encode/decode throughput, the time of one
 //! learner update (A3C and V-trace) with the default policy (4 chunks of 20 steps an update), and
 //! the size and encode time of a weight snapshot. Prints one JSON object. With `quick`, the
-//! updates are those of `cogmap train --preset quick` (its small policy, 16 chunks an update).
+//! updates are those of `cogmap train --preset quick` (its small policy, 16 chunks an update);
+//! with `thesis`, those of the thesis study's runs (the default policy, 16 chunks an update).
 //!
-//! `cargo run --release -p cogmap-learner --example learner_bench [-- UPDATES [quick]]`
+//! `cargo run --release -p cogmap-learner --example learner_bench [-- UPDATES [quick|thesis]]`
 
 use std::time::Instant;
 
@@ -38,9 +39,13 @@ fn chunk(cfg: &PolicyConfig, steps: usize, sequence: u64, version: u64, rng: &mu
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let updates: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(10);
-    let quick = std::env::args().nth(2).as_deref() == Some("quick");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let (policy, per_update) = if quick { (PolicyConfig::small(), 16) } else { (PolicyConfig::default(), 4) };
+    let (policy, per_update) = match std::env::args().nth(2).as_deref() {
+        None => (PolicyConfig::default(), 4),
+        Some("quick") => (PolicyConfig::small(), 16),
+        Some("thesis") => (PolicyConfig::default(), 16),
+        Some(other) => return Err(format!("unknown mode {other:?} (quick or thesis)").into()),
+    };
 
     // Codec: a 20-step chunk of the default policy's planes (~430 KB) and a ~1 MiB one.
     let mut codec = Vec::new();

@@ -223,7 +223,7 @@ impl Policy {
             batch = Some(b);
             let mut x = plane.clone();
             for layer in tower {
-                x = crate::ops::relu(&layer.forward(&x)?)?;
+                x = layer.forward_relu(&x)?;
             }
             feats.push(x.flatten_from(1)?);
         }

@@ -7,6 +7,11 @@
 //! threading over the small per-image matrices was not benchmarked against it). The forward pass keeps
 //! its im2col matrices for the weight gradient when the kernel needs one. Other dtypes and devices fall
 //! back to candle's own convolution.
+//!
+//! [`conv2d_relu`] fuses a ReLU into the convolution: the activation is applied to each image while
+//! it is in cache, and the backward pass masks the output gradient itself. Besides the ReLU's own
+//! two passes this saves a gradient tensor of the activation's size, which candle's backward pass
+//! would zero and add to.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 use candle_nn::{Init, Module, VarBuilder};
@@ -276,14 +281,31 @@ fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [f32]) {
     }
 }
 
-/// The forward pass on raw buffers: `x` (N,C,H,W), `w` (OC,C/g,kh,kw), optional `b` (OC). With `keep_cols`
-/// it also returns the im2col matrices of the whole batch, for the weight gradient.
+/// The fused ReLU of one output: `v` where `v >= 0` (as candle's ReLU, whose gradient passes
+/// there), else `-0.0`. The zero's sign tells the backward pass which inputs were negative, so
+/// that it needs only the output: [`relu_passes`]. (`+ 0.0` turns an input of `-0.0` into `+0.0`.)
+#[inline]
+fn relu_signed(v: f32) -> f32 {
+    if v >= 0.0 { v + 0.0 } else { -0.0 }
+}
+
+/// Whether the fused ReLU passed the gradient at output `y` ([`relu_signed`]'s sign).
+#[inline]
+fn relu_passes(y: f32) -> bool {
+    !y.is_sign_negative()
+}
+
+/// The forward pass on raw buffers: `x` (N,C,H,W), `w` (OC,C/g,kh,kw), optional `b` (OC), and with
+/// `relu` the fused activation ([`relu_signed`]). With `keep_cols` it also returns the im2col
+/// matrices of the whole batch, for the weight gradient.
+#[allow(clippy::too_many_arguments)]
 fn forward(
     g: &Geom,
     taps: &Taps,
     x: &[f32],
     w: &[f32],
     b: Option<&[f32]>,
+    relu: bool,
     keep_cols: bool,
 ) -> (Vec<f32>, Option<Vec<f32>>) {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
@@ -328,6 +350,9 @@ fn forward(
                     (&w[gi * ocg * kg..], kg, 1),
                     (&cols[gi * kg * p..], p, 1),
                 );
+            }
+            if relu {
+                y.iter_mut().for_each(|v| *v = relu_signed(*v));
             }
         }
     });
@@ -438,6 +463,8 @@ struct Conv2dOp {
     g: Geom,
     /// The unfold's sources, built once for the forward pass and both gradients.
     taps: Arc<Taps>,
+    /// A ReLU follows the convolution (and the bias).
+    relu: bool,
     keep_cols: bool,
     cols: Mutex<Option<Vec<f32>>>,
 }
@@ -448,15 +475,24 @@ impl Conv2dOp {
     }
 
     fn run(&self, x: &[f32], w: &[f32], b: Option<&[f32]>) -> (CpuStorage, Shape) {
-        let (y, cols) = forward(&self.g, &self.taps, x, w, b, self.keep_cols);
+        let (y, cols) = forward(&self.g, &self.taps, x, w, b, self.relu, self.keep_cols);
         if let Ok(mut cell) = self.cols.lock() {
             *cell = cols;
         }
         (CpuStorage::F32(y), self.out_shape())
     }
 
-    fn grads(&self, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
+    /// The gradients of the input and the kernel (each if it needs one) and the gradient of the
+    /// convolution's own output: `gy` itself, or with the fused ReLU `gy` masked by `res`.
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        res: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
         let gy = gy.contiguous()?;
+        let gy = if self.relu { res.contiguous()?.apply_op2_no_bwd(&gy, &ReluMask)? } else { gy };
         let gx = if x.track_op() {
             Some(gy.apply_op2_no_bwd(w, &Conv2dBwdInput { g: self.g, taps: self.taps.clone() })?)
         } else {
@@ -483,8 +519,8 @@ impl CustomOp2 for Conv2dOp {
         Ok(self.run(x, w, None))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, _) = self.grads(x, w, gy)?;
+    fn bwd(&self, x: &Tensor, w: &Tensor, res: &Tensor, gy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, _) = self.grads(x, w, res, gy)?;
         Ok((gx, gw))
     }
 }
@@ -514,12 +550,36 @@ impl CustomOp3 for Conv2dOp {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         gy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (gx, gw, gy) = self.grads(x, w, gy)?;
+        let (gx, gw, gy) = self.grads(x, w, res, gy)?;
         let gb = if b.track_op() { Some(gy.apply_op1_no_bwd(&Conv2dBwdBias { g: self.g })?) } else { None };
         Ok((gx, gw, gb))
+    }
+}
+
+/// The output gradient through the fused ReLU: arguments (output, output gradient).
+struct ReluMask;
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "cogmap-conv2d-relu-mask"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let y = cpu_f32(s1, l1, "conv2d output")?;
+        let gy = cpu_f32(s2, l2, "conv2d output gradient")?;
+        if y.len() != gy.len() {
+            bail!("conv2d relu backward: {} outputs for {} gradients", y.len(), gy.len());
+        }
+        let mask = |(&v, &d): (&f32, &f32)| if relu_passes(v) { d } else { 0.0 };
+        let out = if y.len() < 1 << 15 {
+            y.iter().zip(gy).map(mask).collect()
+        } else {
+            y.par_iter().zip(gy).map(mask).collect()
+        };
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
@@ -582,6 +642,17 @@ impl CustomOp1 for Conv2dBwdBias {
 /// differentiable in all three. f32 tensors on the CPU use cogmap's fast ops; anything else falls
 /// back to candle's own convolution.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig) -> Result<Tensor> {
+    conv2d_act(x, w, b, cfg, false)
+}
+
+/// `relu(conv2d(x, w, b, cfg))` as one op (see the module's documentation), with the same values
+/// and gradients as the two ops apart. Where the convolution is negative the output is `-0.0`
+/// (equal to `0.0`; the sign carries the ReLU's mask to the backward pass).
+pub fn conv2d_relu(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig) -> Result<Tensor> {
+    conv2d_act(x, w, b, cfg, true)
+}
+
+fn conv2d_act(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig, relu: bool) -> Result<Tensor> {
     let g = Geom::new(x, w, cfg)?;
     if let Some(b) = b
         && b.dims() != [g.oc]
@@ -591,13 +662,14 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2dConfig) -> 
     let fast = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
     if !fast {
         let y = x.conv2d(w, cfg.padding, cfg.stride, cfg.dilation, cfg.groups)?;
-        return match b {
-            Some(b) => y.broadcast_add(&b.reshape((1, g.oc, 1, 1))?),
-            None => Ok(y),
+        let y = match b {
+            Some(b) => y.broadcast_add(&b.reshape((1, g.oc, 1, 1))?)?,
+            None => y,
         };
+        return if relu { super::relu(&y) } else { Ok(y) };
     }
     let (x, w) = (x.contiguous()?, w.contiguous()?);
-    let op = Conv2dOp { g, taps: Arc::new(Taps::new(&g)), keep_cols: w.track_op(), cols: Mutex::new(None) };
+    let op = Conv2dOp { g, taps: Arc::new(Taps::new(&g)), relu, keep_cols: w.track_op(), cols: Mutex::new(None) };
     match b {
         Some(b) => x.apply_op3(&w, &b.contiguous()?, op),
         None => x.apply_op2(&w, op),
@@ -657,6 +729,11 @@ impl Conv2d {
     /// The stride, padding, dilation and groups.
     pub fn config(&self) -> Conv2dConfig {
         self.cfg
+    }
+
+    /// The layer followed by a ReLU, fused ([`conv2d_relu`]).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        conv2d_relu(x, &self.weight, self.bias.as_ref(), self.cfg)
     }
 }
 
@@ -789,6 +866,46 @@ mod tests {
                 }
             }
         }
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    #[test]
+    fn fused_relu_matches_the_two_ops_exactly() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for &(n, c, h, w, oc, k, stride, padding, dilation, groups) in &CASES {
+            let cfg = Conv2dConfig { padding, stride, dilation, groups };
+            // the first image (of one, its first channel) is all zeros and one bias is zero: exact
+            // zeros before the ReLU, where its gradient passes
+            let mut xv = values(&randn(&mut rng, &[n, c, h, w]));
+            xv[..if n > 1 { c } else { 1 } * h * w].fill(0.0);
+            let x = Var::from_tensor(&Tensor::from_vec(xv, (n, c, h, w), &Device::Cpu).unwrap()).unwrap();
+            let wt = Var::from_tensor(&randn(&mut rng, &[oc, c / groups, k, k])).unwrap();
+            let mut bv = values(&randn(&mut rng, &[oc]));
+            bv[0] = 0.0;
+            let b = Var::from_tensor(&Tensor::from_vec(bv, oc, &Device::Cpu).unwrap()).unwrap();
+            let fused = conv2d_relu(&x, &wt, Some(&b), cfg).unwrap();
+            let apart = crate::ops::relu(&conv2d(&x, &wt, Some(&b), cfg).unwrap()).unwrap();
+            assert_eq!(values(&fused), values(&apart), "forward of {cfg:?}");
+            let v = values(&apart);
+            assert!(v.contains(&0.0) && v.iter().any(|&v| v > 0.0), "the case must have zeros and positives");
+            let r = randn(&mut rng, fused.dims());
+            let g_fused = (&fused * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_apart = (&apart * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, v) in [("x", x.as_tensor()), ("w", wt.as_tensor()), ("b", b.as_tensor())] {
+                let (a, e) = (values(g_fused.get(v).unwrap()), values(g_apart.get(v).unwrap()));
+                assert!(e.iter().any(|v| v.abs() > 0.1), "gradient of {name} is degenerate for {cfg:?}");
+                assert_eq!(a, e, "gradient of {name} for {cfg:?}");
+            }
+        }
+        // another dtype takes candle's ops, fused or not
+        let x = randn(&mut rng, &[1, 2, 6, 6]).to_dtype(DType::F64).unwrap();
+        let w = randn(&mut rng, &[3, 2, 3, 3]).to_dtype(DType::F64).unwrap();
+        let y = conv2d_relu(&x, &w, None, Conv2dConfig::default()).unwrap();
+        assert_eq!(y.dtype(), DType::F64);
+        assert!(y.flatten_all().unwrap().to_vec1::<f64>().unwrap().iter().all(|&v| v >= 0.0));
     }
 
     #[test]

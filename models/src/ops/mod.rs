@@ -9,7 +9,7 @@ pub mod pool;
 pub mod relu;
 
 pub use batch_norm::{BatchNorm2d, batch_norm_train};
-pub use conv2d::{Conv2d, Conv2dConfig, conv2d};
+pub use conv2d::{Conv2d, Conv2dConfig, conv2d, conv2d_relu};
 pub use pool::{avg_pool2d, max_pool2d, upsample_nearest2d};
 pub use relu::relu;
 

@@ -12,6 +12,12 @@ mod train;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc keeps freed pages for reuse. With glibc's allocator every large tensor (the im2col
+/// matrices of a batch run to 100 MB) was a fresh `mmap`, faulted in and zeroed page by page:
+/// learner updates of the thesis study took a third longer.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// cogmap: train and evaluate robots that search for objects in procedurally generated houses.
 #[derive(Parser, Debug)]
 #[command(name = "cogmap", version, about, long_about = None)]

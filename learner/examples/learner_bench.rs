@@ -8,6 +8,10 @@
 
 use std::time::Instant;
 
+/// The allocator of the `cogmap` binary, so that the timings are its.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use cogmap_learner::{Chunk, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, Plane, VtraceConfig};
 use cogmap_models::nets::PolicyConfig;
 use rand::{Rng, SeedableRng};

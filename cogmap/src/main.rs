@@ -12,9 +12,9 @@ mod train;
 
 use clap::{Parser, Subcommand};
 
-/// mimalloc keeps freed pages for reuse. With glibc's allocator every large tensor (the im2col
-/// matrices of a batch run to 100 MB) was a fresh `mmap`, faulted in and zeroed page by page:
-/// learner updates of the thesis study took a third longer.
+/// mimalloc keeps freed pages for reuse. With glibc's allocator every large tensor (the kept im2col
+/// matrices of a learner batch reach 47 MB) was a fresh `mmap`, faulted in and zeroed page by
+/// page: the thesis study's learner updates took about a quarter longer.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

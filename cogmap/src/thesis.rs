@@ -149,7 +149,7 @@ impl ThesisRun {
 }
 
 /// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 8 M frames of
-/// training per run (about 2 hours on 2 cores); the learner's settings are `quick`'s.
+/// training per run (about 1.5 hours on 2 cores); the learner's settings are `quick`'s.
 fn full_base() -> Preset {
     let quick = Preset::quick();
     // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.

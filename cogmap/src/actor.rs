@@ -108,6 +108,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         None => None,
     };
     let representation = if predictor.is_some() { "predicted" } else { "ground_truth" };
+    let memo = predictor.clone();
     let servers: Vec<EnvServerAddr> = args
         .env_grpc
         .iter()
@@ -193,7 +194,8 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
     let env_source = actor.env_source();
     tracing::info!(id = args.id, incarnation, houses, envs = %env_source, representation, "actor running");
     let stats = actor.run(sink.as_mut(), weights.as_mut(), &stop, args.max_rounds, &reconnect).context("actor loop")?;
-    tracing::info!(?stats, "actor stopped");
+    let memo = memo.map(|p| p.memo_stats());
+    tracing::info!(?stats, ?memo, "actor stopped");
     println!(
         "{}",
         serde_json::json!({
@@ -202,6 +204,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
             "weight_updates": stats.weight_updates, "weight_version": actor.weight_version(),
             "envs": env_source, "env_restarts": stats.env_restarts, "steps_discarded": stats.steps_discarded,
             "representation": representation,
+            "prediction_memo": memo.map(|m| serde_json::json!({"hits": m.hits, "misses": m.misses, "entries": m.entries})),
         })
     );
     Ok(())

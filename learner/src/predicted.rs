@@ -8,8 +8,17 @@
 //! over [`ObsSpec::map_extent`] metres (the policy's window must lie inside the mapper's); `mask` =
 //! 1 where the segmenter's arg-max class of the front view is the target's class. Inference only
 //! (batch norms use their running statistics), one batched forward pass of each network per call.
+//!
+//! The networks are frozen and the simulator deterministic, so the same cross-views always give the
+//! same prediction, and agents keep coming back to the same states (a house has a few thousand).
+//! A [`Predictor`] therefore remembers its last predictions by a hash of the views' bytes and runs
+//! the networks only on views it has not seen. Inference was the predicted runs' bottleneck: a
+//! setting-1 run made 121 frames/s against 1,600 on ground truth; with the memo it reaches 1,000
+//! within 100 s, as the house's states fill it.
 
+use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Tensor};
 use cogmap_env::category::num_classes;
@@ -19,7 +28,68 @@ use cogmap_models::nets::mapper::FREE;
 use cogmap_models::nets::{Mapper, Model, NetError, Network, PolicyConfig, PolicyVariant, Segmenter};
 use serde::{Deserialize, Serialize};
 
+use crate::hash::xxh64;
 use crate::obs::ObsSpec;
+
+/// Predictions a [`Predictor`] remembers by default: the states of a few houses (setting 2 trains
+/// in 4). About 5 KB each at the thesis's sizes, so about 340 MB when full.
+pub const MEMO_ENTRIES: usize = 65_536;
+
+/// What the networks said about one set of cross-views: the resampled map (1 = free) and the
+/// segmenter's class of every front-view pixel.
+#[derive(Debug)]
+struct Prediction {
+    free: Vec<u8>,
+    classes: Vec<u8>,
+}
+
+/// A bounded memo of predictions by the xxh64 of the views' RGB bytes; the oldest goes first.
+#[derive(Debug, Default)]
+struct Memo {
+    capacity: usize,
+    entries: HashMap<u64, Arc<Prediction>>,
+    order: VecDeque<u64>,
+    hits: u64,
+    misses: u64,
+}
+
+impl Memo {
+    fn get(&mut self, key: u64) -> Option<Arc<Prediction>> {
+        let found = self.entries.get(&key).cloned();
+        if found.is_some() {
+            self.hits += 1;
+        } else {
+            self.misses += 1;
+        }
+        found
+    }
+
+    fn insert(&mut self, key: u64, p: Arc<Prediction>) {
+        if self.capacity == 0 || self.entries.insert(key, p).is_some() {
+            return;
+        }
+        self.order.push_back(key);
+        while self.entries.len() > self.capacity {
+            match self.order.pop_front() {
+                Some(old) => {
+                    self.entries.remove(&old);
+                }
+                None => break,
+            }
+        }
+    }
+}
+
+/// How often a [`Predictor`] found its prediction remembered.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MemoStats {
+    /// Views whose prediction was remembered.
+    pub hits: u64,
+    /// Views the networks ran on.
+    pub misses: u64,
+    /// Predictions remembered now.
+    pub entries: usize,
+}
 
 /// Cross-views per observation, in the env-server's order: front, right, back, left.
 pub const VIEWS: usize = 4;
@@ -155,6 +225,7 @@ pub struct Predictor {
     resample: Vec<usize>,
     mapper_size: usize,
     device: Device,
+    memo: Mutex<Memo>,
 }
 
 impl std::fmt::Debug for Predictor {
@@ -233,6 +304,7 @@ impl Predictor {
             resample,
             mapper_size: m.map_size,
             device,
+            memo: Mutex::new(Memo { capacity: MEMO_ENTRIES, ..Memo::default() }),
         };
         me.dry_run()?;
         Ok(me)
@@ -241,6 +313,23 @@ impl Predictor {
     /// The checkpoints.
     pub fn paths(&self) -> &PredictorPaths {
         &self.paths
+    }
+
+    /// Remembers at most `entries` predictions ([`MEMO_ENTRIES`] by default; 0: none), forgetting
+    /// the ones it has.
+    pub fn with_memo(self, entries: usize) -> Self {
+        if let Ok(mut m) = self.memo.lock() {
+            *m = Memo { capacity: entries, ..Memo::default() };
+        }
+        self
+    }
+
+    /// The memo's hits and misses so far.
+    pub fn memo_stats(&self) -> MemoStats {
+        self.memo.lock().map_or_else(
+            |_| MemoStats::default(),
+            |m| MemoStats { hits: m.hits, misses: m.misses, entries: m.entries.len() },
+        )
     }
 
     /// Runs both networks once on black views so that size problems show at load time.
@@ -265,39 +354,77 @@ impl Predictor {
     }
 
     /// The policy's planes (`map`, `mask`; each `Vec` of S * S values in {0, 1}) of each
-    /// environment's views, with one batched forward pass of each network.
+    /// environment's views: remembered ones from the memo, the others with one batched forward
+    /// pass of each network.
     pub fn predict(&self, batch: &[ViewsRef<'_>]) -> Result<Vec<Vec<Vec<f32>>>, PredictError> {
-        let b = batch.len();
-        if b == 0 {
-            return Ok(Vec::new());
-        }
         let s = self.side;
         let (hw, view) = (s * s, 3 * s * s);
-        let mut views = Vec::with_capacity(b * VIEWS * view);
         for (index, v) in batch.iter().enumerate() {
             if v.rgb.len() != VIEWS * view {
                 return Err(PredictError::Input { index, found: v.rgb.len(), expected: VIEWS * view, side: s });
             }
-            for rgb in v.rgb.chunks_exact(view) {
-                push_planes(&mut views, rgb, hw);
+        }
+        let keys: Vec<u64> = batch.iter().map(|v| xxh64(v.rgb, 0)).collect();
+        let mut found: Vec<Option<Arc<Prediction>>> = match self.memo.lock() {
+            Ok(mut m) => keys.iter().map(|&k| m.get(k)).collect(),
+            Err(_) => vec![None; batch.len()],
+        };
+        let missed: Vec<usize> = (0..batch.len()).filter(|&i| found[i].is_none()).collect();
+        if !missed.is_empty() {
+            let fresh = self.run_networks(missed.iter().map(|&i| batch[i].rgb), missed.len(), hw)?;
+            let mut memo = self.memo.lock().ok();
+            for (&i, p) in missed.iter().zip(fresh) {
+                let p = Arc::new(p);
+                if let Some(m) = memo.as_mut() {
+                    m.insert(keys[i], p.clone());
+                }
+                found[i] = Some(p);
             }
         }
-        let views = Tensor::from_vec(views, (b, VIEWS, 3, s, s), &self.device)?;
+        Ok(found
+            .iter()
+            .zip(batch)
+            .filter_map(|(p, v)| {
+                let p = p.as_ref()?;
+                let map = p.free.iter().map(|&f| f32::from(f)).collect();
+                let mask = p.classes.iter().map(|&c| f32::from(c == v.target)).collect();
+                Some(vec![map, mask])
+            })
+            .collect())
+    }
+
+    /// Both networks on `n` sets of cross-views (checked to be `VIEWS` views of `hw` pixels).
+    fn run_networks<'a>(
+        &self,
+        rgbs: impl Iterator<Item = &'a [u8]>,
+        n: usize,
+        hw: usize,
+    ) -> Result<Vec<Prediction>, PredictError> {
+        let s = self.side;
+        let mut views = Vec::with_capacity(n * VIEWS * 3 * hw);
+        for rgb in rgbs {
+            for one in rgb.chunks_exact(3 * hw) {
+                push_planes(&mut views, one, hw);
+            }
+        }
+        let views = Tensor::from_vec(views, (n, VIEWS, 3, s, s), &self.device)?;
         let front = views.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?;
         let cells = self.mapper.net.forward_t(&views, false)?.argmax(1)?.to_vec3::<u32>()?;
         let classes = self.segmenter.net.forward_t(&front, false)?.argmax(1)?.to_vec3::<u32>()?;
-        let mut out = Vec::with_capacity(b);
-        for ((cells, classes), v) in cells.iter().zip(&classes).zip(batch) {
-            let mut map = Vec::with_capacity(self.map_size * self.map_size);
-            for &i in &self.resample {
-                let row = &cells[i];
-                map.extend(self.resample.iter().map(|&j| f32::from(row[j] == FREE)));
-            }
-            let target = u32::from(v.target);
-            let mask = classes.iter().flat_map(|row| row.iter().map(move |&c| f32::from(c == target))).collect();
-            out.push(vec![map, mask]);
-        }
-        Ok(out)
+        Ok(cells
+            .iter()
+            .zip(&classes)
+            .map(|(cells, classes)| {
+                let mut free = Vec::with_capacity(self.map_size * self.map_size);
+                for &i in &self.resample {
+                    let row = &cells[i];
+                    free.extend(self.resample.iter().map(|&j| u8::from(row[j] == FREE)));
+                }
+                // class ids fit a byte: the segmenter was checked to have the simulator's classes
+                let classes = classes.iter().flatten().map(|&c| c.min(255) as u8).collect();
+                Prediction { free, classes }
+            })
+            .collect())
     }
 
     /// The predicted planes of in-process environments' current states (their cameras must render
@@ -428,6 +555,42 @@ mod tests {
         assert!(planes[0][0].iter().zip(&cells).all(|(&m, &c)| m == f32::from(c == FREE)));
         let short = p.predict(&[ViewsRef { rgb: &rgb[1..], target: 5 }]).unwrap_err();
         assert!(matches!(short, PredictError::Input { index: 0, .. }), "{short}");
+    }
+
+    fn tiny_predictor(memo: usize) -> Predictor {
+        let policy = PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) };
+        let mapper = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
+        Predictor::new(
+            Model::new(&mapper, 1, &Device::Cpu).unwrap(),
+            Model::new(&SegmenterConfig::tiny(num_classes()), 2, &Device::Cpu).unwrap(),
+            PredictorPaths { mapper: "m".into(), segmenter: "s".into() },
+            &policy,
+            &ObsSpec::default(),
+        )
+        .unwrap()
+        .with_memo(memo)
+    }
+
+    #[test]
+    fn remembered_predictions_equal_fresh_ones_and_the_memo_is_bounded() {
+        let views: Vec<Vec<u8>> =
+            (0..3).map(|k| (0..VIEWS * 3 * 32 * 32).map(|i| ((i * 7 + k * 13) % 251) as u8).collect()).collect();
+        let batch = |idx: &[usize], target: u8| -> Vec<ViewsRef<'_>> {
+            idx.iter().map(|&i| ViewsRef { rgb: &views[i], target }).collect()
+        };
+        let fresh = tiny_predictor(0);
+        let p = tiny_predictor(2);
+        let first = p.predict(&batch(&[0, 1], 5)).unwrap();
+        assert_eq!(p.memo_stats(), MemoStats { hits: 0, misses: 2, entries: 2 });
+        // remembered views give what the networks give, for any target; new views are computed
+        let again = p.predict(&batch(&[1, 0, 2], 7)).unwrap();
+        assert_eq!(again, fresh.predict(&batch(&[1, 0, 2], 7)).unwrap());
+        assert_eq!((again[0][0].clone(), again[1][0].clone()), (first[1][0].clone(), first[0][0].clone()));
+        assert_eq!(p.memo_stats(), MemoStats { hits: 2, misses: 3, entries: 2 });
+        // bounded: the third views pushed out the oldest (views 0), which is computed again
+        assert_eq!(p.predict(&batch(&[0], 5)).unwrap(), first[..1]);
+        assert_eq!(p.memo_stats(), MemoStats { hits: 2, misses: 4, entries: 2 });
+        assert_eq!(fresh.memo_stats().entries, 0, "a memo of 0 remembers nothing");
     }
 }
 

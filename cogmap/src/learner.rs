@@ -152,7 +152,17 @@ pub fn on_stdin_eof(then: impl FnOnce() + Send + 'static) -> Result<()> {
     Ok(())
 }
 
-/// Sets `flag` on Ctrl-C or SIGTERM (from a small background thread).
+/// While set, a shutdown signal ends the process at once: [`exit_on_signal`].
+static EXIT_ON_SIGNAL: AtomicBool = AtomicBool::new(false);
+
+/// While `on`, Ctrl-C or SIGTERM ends the process at once instead of asking it to stop, for
+/// phases with nothing left to save (`cogmap train`'s evaluation after the final checkpoint).
+pub fn exit_on_signal(on: bool) {
+    EXIT_ON_SIGNAL.store(on, Ordering::Release);
+}
+
+/// Sets `flag` on Ctrl-C or SIGTERM (from a small background thread); a second signal, or any
+/// while [`exit_on_signal`] is on, ends the process at once with status 130.
 pub fn on_shutdown_signal(flag: Arc<AtomicBool>) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("signal runtime")?;
     std::thread::Builder::new()
@@ -160,18 +170,26 @@ pub fn on_shutdown_signal(flag: Arc<AtomicBool>) -> Result<()> {
         .spawn(move || {
             rt.block_on(async move {
                 #[cfg(unix)]
-                {
-                    use tokio::signal::unix::{SignalKind, signal};
-                    let Ok(mut term) = signal(SignalKind::terminate()) else { return };
+                let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) else {
+                    return;
+                };
+                let mut requests = 0u32;
+                loop {
+                    #[cfg(unix)]
                     tokio::select! {
                         _ = tokio::signal::ctrl_c() => {}
                         _ = term.recv() => {}
                     }
+                    #[cfg(not(unix))]
+                    let _ = tokio::signal::ctrl_c().await;
+                    requests += 1;
+                    if requests > 1 || EXIT_ON_SIGNAL.load(Ordering::Acquire) {
+                        tracing::warn!("stopping at once");
+                        std::process::exit(130);
+                    }
+                    tracing::info!("shutdown requested (once more to stop at once)");
+                    flag.store(true, Ordering::Release);
                 }
-                #[cfg(not(unix))]
-                let _ = tokio::signal::ctrl_c().await;
-                tracing::info!("shutdown requested");
-                flag.store(true, Ordering::Release);
             });
         })
         .context("starting the signal thread")?;

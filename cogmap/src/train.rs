@@ -278,6 +278,22 @@ pub struct Summary {
     pub wall_seconds: f64,
 }
 
+/// [`crate::learner::exit_on_signal`] for as long as it lives.
+struct ExitOnSignal;
+
+impl ExitOnSignal {
+    fn on() -> Self {
+        crate::learner::exit_on_signal(true);
+        ExitOnSignal
+    }
+}
+
+impl Drop for ExitOnSignal {
+    fn drop(&mut self) {
+        crate::learner::exit_on_signal(false);
+    }
+}
+
 fn spawn(exe: &Path, args: &[String], stdin: Stdio) -> Result<Child> {
     Command::new(exe)
         .args(args)
@@ -533,6 +549,9 @@ pub fn train_once(
     if !status.success() {
         bail!("the learner failed ({status})");
     }
+    // The final checkpoint is written and the children are gone: a signal during the evaluation
+    // ends the process at once (set before the check, so that no signal falls between the two).
+    let _exit_on_signal = ExitOnSignal::on();
     if interrupted.load(Ordering::Acquire) {
         tracing::info!("interrupted: the learner wrote its final checkpoint; skipping the evaluation");
         return Ok(None);

@@ -18,6 +18,7 @@ use candle_nn::{Init, Module, VarBuilder};
 use rayon::prelude::*;
 use std::sync::{Arc, Mutex};
 
+use super::relu::ReluBwd;
 use super::{cpu_f32, gemm_f32, par_chunk_len};
 
 /// Hyper-parameters of a 2-D convolution (the same meaning as PyTorch's and candle's).
@@ -492,7 +493,11 @@ impl Conv2dOp {
         gy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Tensor)> {
         let gy = gy.contiguous()?;
-        let gy = if self.relu { res.contiguous()?.apply_op2_no_bwd(&gy, &ReluMask)? } else { gy };
+        let gy = if self.relu {
+            res.contiguous()?.apply_op2_no_bwd(&gy, &ReluBwd { passes: relu_passes, what: "conv2d output" })?
+        } else {
+            gy
+        };
         let gx = if x.track_op() {
             Some(gy.apply_op2_no_bwd(w, &Conv2dBwdInput { g: self.g, taps: self.taps.clone() })?)
         } else {
@@ -556,30 +561,6 @@ impl CustomOp3 for Conv2dOp {
         let (gx, gw, gy) = self.grads(x, w, res, gy)?;
         let gb = if b.track_op() { Some(gy.apply_op1_no_bwd(&Conv2dBwdBias { g: self.g })?) } else { None };
         Ok((gx, gw, gb))
-    }
-}
-
-/// The output gradient through the fused ReLU: arguments (output, output gradient).
-struct ReluMask;
-
-impl CustomOp2 for ReluMask {
-    fn name(&self) -> &'static str {
-        "cogmap-conv2d-relu-mask"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let y = cpu_f32(s1, l1, "conv2d output")?;
-        let gy = cpu_f32(s2, l2, "conv2d output gradient")?;
-        if y.len() != gy.len() {
-            bail!("conv2d relu backward: {} outputs for {} gradients", y.len(), gy.len());
-        }
-        let mask = |(&v, &d): (&f32, &f32)| if relu_passes(v) { d } else { 0.0 };
-        let out = if y.len() < 1 << 15 {
-            y.iter().zip(gy).map(mask).collect()
-        } else {
-            y.par_iter().zip(gy).map(mask).collect()
-        };
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 

@@ -40,25 +40,33 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &ReluBwd)?))
+        let bwd = ReluBwd { passes: |v| v >= 0.0, what: "relu input" };
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &bwd)?))
     }
 }
 
-/// The input gradient: the output gradient where the input is at least zero, else zero.
-struct ReluBwd;
+/// A ReLU's input gradient, arguments (`of`, output gradient): the output gradient where
+/// `passes(of)`, else zero. `of` is the ReLU's input here, a fused ReLU's output elsewhere.
+pub(super) struct ReluBwd<P> {
+    /// Whether the gradient passes at this value of the first argument (a function item or a
+    /// closure, so that it inlines).
+    pub(super) passes: P,
+    /// What the first argument is, for errors.
+    pub(super) what: &'static str,
+}
 
-impl CustomOp2 for ReluBwd {
+impl<P: Fn(f32) -> bool + Send + Sync> CustomOp2 for ReluBwd<P> {
     fn name(&self) -> &'static str {
         "cogmap-relu-bwd"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = cpu_f32(s1, l1, "relu input")?;
+        let x = cpu_f32(s1, l1, self.what)?;
         let g = cpu_f32(s2, l2, "relu output gradient")?;
         if x.len() != g.len() {
-            candle_core::bail!("relu backward: {} inputs for {} gradients", x.len(), g.len());
+            candle_core::bail!("relu backward: {} values of the {} for {} gradients", x.len(), self.what, g.len());
         }
-        Ok((CpuStorage::F32(zip_map(x, g, |v, d| if v >= 0.0 { d } else { 0.0 })), l1.shape().clone()))
+        Ok((CpuStorage::F32(zip_map(x, g, |v, d| if (self.passes)(v) { d } else { 0.0 })), l1.shape().clone()))
     }
 }
 

@@ -13,8 +13,8 @@
 //! same prediction, and agents keep coming back to the same states (a house has a few thousand).
 //! A [`Predictor`] therefore remembers its last predictions by a hash of the views' bytes and runs
 //! the networks only on views it has not seen. Inference was the predicted runs' bottleneck: a
-//! setting-1 run made 121 frames/s against 1,600 on ground truth; with the memo it reaches 1,000
-//! within 100 s, as the house's states fill it.
+//! setting-1 run made 121 frames/s against 1,600 on ground truth; with the memo it reaches
+//! 1,600-1,700 within 70 s, as the house's states fill it.
 
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};

@@ -371,7 +371,8 @@ impl Predictor {
         };
         let missed: Vec<usize> = (0..batch.len()).filter(|&i| found[i].is_none()).collect();
         if !missed.is_empty() {
-            let fresh = self.run_networks(missed.iter().map(|&i| batch[i].rgb), missed.len(), hw)?;
+            let rgbs: Vec<&[u8]> = missed.iter().map(|&i| batch[i].rgb).collect();
+            let fresh = self.run_networks(&rgbs, hw)?;
             let mut memo = self.memo.lock().ok();
             for (&i, p) in missed.iter().zip(fresh) {
                 let p = Arc::new(p);
@@ -393,14 +394,9 @@ impl Predictor {
             .collect())
     }
 
-    /// Both networks on `n` sets of cross-views (checked to be `VIEWS` views of `hw` pixels).
-    fn run_networks<'a>(
-        &self,
-        rgbs: impl Iterator<Item = &'a [u8]>,
-        n: usize,
-        hw: usize,
-    ) -> Result<Vec<Prediction>, PredictError> {
-        let s = self.side;
+    /// Both networks on sets of cross-views (checked to be `VIEWS` views of `hw` pixels each).
+    fn run_networks(&self, rgbs: &[&[u8]], hw: usize) -> Result<Vec<Prediction>, PredictError> {
+        let (s, n) = (self.side, rgbs.len());
         let mut views = Vec::with_capacity(n * VIEWS * 3 * hw);
         for rgb in rgbs {
             for one in rgb.chunks_exact(3 * hw) {

@@ -16,10 +16,11 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, bail};
 use candle_nn::{Init, Module, VarBuilder};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 use std::sync::{Arc, Mutex};
 
 use super::relu::ReluBwd;
-use super::{cpu_f32, gemm_f32, par_chunk_len};
+use super::{assume_init, cpu_f32, fresh, gemm_f32, gemm_f32_write, init_mut, init_ref, par_chunk_len};
 
 /// Hyper-parameters of a 2-D convolution (the same meaning as PyTorch's and candle's).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -196,16 +197,22 @@ impl Taps {
     }
 }
 
-/// Unfolds one image `x` (C x H x W) into `cols` ((C*kh*kw) x (OH*OW)).
-fn im2col(g: &Geom, taps: &Taps, x: &[f32], cols: &mut [f32]) {
+/// Unfolds one image `x` (C x H x W) into `cols` ((C*kh*kw) x (OH*OW)), writing every element
+/// (`cols` may be fresh memory) and returning it.
+fn im2col<'a>(g: &Geom, taps: &Taps, x: &[f32], cols: &'a mut [MaybeUninit<f32>]) -> &'a [f32] {
+    const ZERO: MaybeUninit<f32> = MaybeUninit::new(0.0);
+    let n = g.c * g.kh * g.kw * g.p();
+    let cols = &mut cols[..n];
     if let Some(table) = &taps.table {
+        assert_eq!(table.len(), n, "im2col: a table entry per element");
         for (d, &i) in cols.iter_mut().zip(table) {
             // branch-free: padding reads entry 0 and keeps zero
             let inside = (i as usize) < x.len();
             let v = x[if inside { i as usize } else { 0 }];
-            *d = if inside { v } else { 0.0 };
+            d.write(if inside { v } else { 0.0 });
         }
-        return;
+        // SAFETY: the loop wrote every element (one table entry each)
+        return unsafe { init_ref(cols) };
     }
     let (h, w, ow, p) = (g.h, g.w, g.ow, g.p());
     for c in 0..g.c {
@@ -214,36 +221,46 @@ fn im2col(g: &Geom, taps: &Taps, x: &[f32], cols: &mut [f32]) {
             for (kj, &(x_lo, x_hi, ix0)) in taps.xs.iter().enumerate() {
                 let row = (c * g.kh + ki) * g.kw + kj;
                 let dst = &mut cols[row * p..(row + 1) * p];
-                dst[..y_lo * ow].fill(0.0);
-                dst[y_hi * ow..].fill(0.0);
+                dst[..y_lo * ow].fill(ZERO);
+                dst[y_hi * ow..].fill(ZERO);
                 if x_hi <= x_lo {
                     // every tap of this kernel column falls in the padding
-                    dst[y_lo * ow..y_hi * ow].fill(0.0);
+                    dst[y_lo * ow..y_hi * ow].fill(ZERO);
                     continue;
                 }
                 let len = x_hi - x_lo;
                 for (oy, drow) in dst[y_lo * ow..y_hi * ow].chunks_exact_mut(ow).enumerate() {
                     let iy = (((y_lo + oy) * g.stride) as isize + dy) as usize;
                     let xrow = &xc[iy * w + ix0..(iy + 1) * w];
-                    drow[..x_lo].fill(0.0);
-                    drow[x_hi..].fill(0.0);
+                    drow[..x_lo].fill(ZERO);
+                    drow[x_hi..].fill(ZERO);
                     let drow = &mut drow[x_lo..x_hi];
                     if g.stride == 1 {
-                        drow.copy_from_slice(&xrow[..len]);
+                        for (d, v) in drow.iter_mut().zip(&xrow[..len]) {
+                            d.write(*v);
+                        }
                     } else {
+                        assert!(xrow.len() > (len - 1) * g.stride, "im2col: a source per tap");
                         for (d, v) in drow.iter_mut().zip(xrow.iter().step_by(g.stride)) {
-                            *d = *v;
+                            d.write(*v);
                         }
                     }
                 }
             }
         }
     }
+    // SAFETY: rows of `p` elements, one per (channel, kernel row, kernel column): each row's
+    // padding (before y_lo, from y_hi, and the columns outside x_lo..x_hi) is written zero and
+    // its x_lo..x_hi columns are copied (`len` sources each: sliced or asserted)
+    unsafe { init_ref(cols) }
 }
 
-/// Folds `cols` ((C*kh*kw) x (OH*OW)) back into one image `x` (C x H x W), adding overlapping taps.
-fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [f32]) {
-    x.fill(0.0);
+/// Folds `cols` ((C*kh*kw) x (OH*OW)) back into one image `x` (C x H x W), adding overlapping taps
+/// (`x` may be fresh memory: it is zeroed first).
+fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [MaybeUninit<f32>]) {
+    x.fill(MaybeUninit::new(0.0));
+    // SAFETY: every element was just written
+    let x = unsafe { init_mut(x) };
     if let Some(table) = &taps.table {
         for (&s, &i) in cols.iter().zip(table) {
             if let Some(d) = x.get_mut(i as usize) {
@@ -309,17 +326,17 @@ fn forward(
     relu: bool,
     keep_cols: bool,
 ) -> (Vec<f32>, Option<Vec<f32>>) {
-    let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let (p, kg) = (g.p(), g.kg());
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
     let img_cols = if g.pointwise() { 0 } else { g.groups * kg * p };
-    let mut out = vec![0f32; g.n * img_out];
+    let mut out = fresh(g.n * img_out);
     let chunk = par_chunk_len(g.n);
     let keep = keep_cols && img_cols > 0;
-    let mut kept = if keep { vec![0f32; g.n * img_cols] } else { Vec::new() };
-    let mut scratch: Vec<Vec<f32>> =
-        if keep { Vec::new() } else { (0..g.n.div_ceil(chunk)).map(|_| vec![0f32; img_cols]).collect() };
-    let kept_chunks: Vec<&mut [f32]> = if keep {
+    let mut kept = if keep { fresh(g.n * img_cols) } else { Vec::new() };
+    let mut scratch: Vec<Vec<MaybeUninit<f32>>> =
+        if keep { Vec::new() } else { (0..g.n.div_ceil(chunk)).map(|_| fresh(img_cols)).collect() };
+    let kept_chunks: Vec<&mut [MaybeUninit<f32>]> = if keep {
         kept.chunks_mut(chunk * img_cols).collect()
     } else {
         scratch.iter_mut().map(|v| v.as_mut_slice()).collect()
@@ -332,32 +349,48 @@ fn forward(
                 xi
             } else {
                 let c = if keep { &mut colbuf[j * img_cols..(j + 1) * img_cols] } else { &mut colbuf[..] };
-                im2col(g, taps, xi, c);
-                c
+                im2col(g, taps, xi, c)
             };
-            if let Some(b) = b {
-                for (row, &bv) in y.chunks_mut(p).zip(b) {
-                    row.fill(bv);
-                }
-            }
-            for gi in 0..g.groups {
-                gemm_f32(
-                    ocg,
-                    p,
-                    kg,
-                    &mut y[gi * ocg * p..],
-                    p,
-                    b.is_some(),
-                    (&w[gi * ocg * kg..], kg, 1),
-                    (&cols[gi * kg * p..], p, 1),
-                );
-            }
+            let y = image_out(g, y, w, cols, b);
             if relu {
                 y.iter_mut().for_each(|v| *v = relu_signed(*v));
             }
         }
     });
-    (out, keep.then_some(kept))
+    // SAFETY: `image_out` wrote every image of `out`; with `keep` the images' im2col wrote each
+    // image's `img_cols` floats of `kept` (`img_cols == C*kh*kw*OH*OW`, what im2col writes)
+    unsafe { (assume_init(out), keep.then(|| assume_init(kept))) }
+}
+
+/// One image's output `y` (OC x OH*OW, fresh memory) = bias + W @ cols, group by group; every
+/// element is written.
+fn image_out<'a>(g: &Geom, y: &'a mut [MaybeUninit<f32>], w: &[f32], cols: &[f32], b: Option<&[f32]>) -> &'a mut [f32] {
+    let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
+    let y = &mut y[..g.oc * p];
+    let wg = |gi: usize| (&w[gi * ocg * kg..], kg, 1);
+    let cg = |gi: usize| (&cols[gi * kg * p..], p, 1);
+    match b {
+        Some(b) => {
+            assert!(b.len() >= g.oc, "conv2d: a bias per output channel");
+            for (row, &bv) in y.chunks_mut(p).zip(b) {
+                row.fill(MaybeUninit::new(bv));
+            }
+            // SAFETY: each of the OC rows of p was filled with its bias (asserted above)
+            let y = unsafe { init_mut(y) };
+            for gi in 0..g.groups {
+                gemm_f32(ocg, p, kg, &mut y[gi * ocg * p..], p, true, wg(gi), cg(gi));
+            }
+            y
+        }
+        None => {
+            for gi in 0..g.groups {
+                gemm_f32_write(ocg, p, kg, &mut y[gi * ocg * p..], p, wg(gi), cg(gi));
+            }
+            // SAFETY: group gi's gemm wrote its rows gi*ocg..(gi+1)*ocg of p, and
+            // `groups * ocg == oc` (`Geom` checks the division)
+            unsafe { init_mut(y) }
+        }
+    }
 }
 
 /// The input gradient on raw buffers: `gy` (N,OC,OH,OW), `w` (OC,C/g,kh,kw) -> (N,C,H,W).
@@ -365,33 +398,35 @@ fn backward_input(g: &Geom, taps: &Taps, gy: &[f32], w: &[f32]) -> Vec<f32> {
     let (p, kg, ocg) = (g.p(), g.kg(), g.ocg());
     let img_in = g.c * g.h * g.w;
     let img_out = g.oc * p;
-    let mut gx = vec![0f32; g.n * img_in];
+    let mut gx = fresh(g.n * img_in);
     let chunk = par_chunk_len(g.n);
     gx.par_chunks_mut(chunk * img_in).enumerate().for_each(|(ci, gxs)| {
-        let mut cols = if g.pointwise() { Vec::new() } else { vec![0f32; g.groups * kg * p] };
+        let mut cols = if g.pointwise() { Vec::new() } else { fresh(g.groups * kg * p) };
         for (j, gxi) in gxs.chunks_mut(img_in).enumerate() {
             let i = ci * chunk + j;
             let gyi = &gy[i * img_out..(i + 1) * img_out];
-            let dst: &mut [f32] = if g.pointwise() { gxi } else { &mut cols };
+            let dst = if g.pointwise() { &mut gxi[..] } else { &mut cols[..] };
             for gi in 0..g.groups {
                 // cols_g (kg x P) = W_g^T (kg x ocg) @ gy_g (ocg x P)
-                gemm_f32(
+                gemm_f32_write(
                     kg,
                     p,
                     ocg,
                     &mut dst[gi * kg * p..],
                     p,
-                    false,
                     (&w[gi * ocg * kg..], 1, kg),
                     (&gyi[gi * ocg * p..], p, 1),
                 );
             }
             if !g.pointwise() {
-                col2im(g, taps, &cols, gxi);
+                // SAFETY: group gi's gemm wrote rows gi*kg..(gi+1)*kg of P, all `groups * kg`
+                col2im(g, taps, unsafe { init_ref(&cols) }, gxi);
             }
         }
     });
-    gx
+    // SAFETY: every image of `gx` was written: pointwise, by the gemms (its `groups * kg == C`
+    // rows of `P == H*W`), else zeroed and summed into by `col2im`
+    unsafe { assume_init(gx) }
 }
 
 /// The weight gradient on raw buffers: `x` (N,C,H,W), `gy` (N,OC,OH,OW) -> (OC,C/g,kh,kw).
@@ -405,7 +440,7 @@ fn backward_weight(g: &Geom, taps: &Taps, x: &[f32], gy: &[f32], kept: Option<&[
         .into_par_iter()
         .map(|ci| {
             let mut gw = vec![0f32; g.oc * kg];
-            let mut cols = if g.pointwise() || kept.is_some() { Vec::new() } else { vec![0f32; g.groups * kg * p] };
+            let mut cols = if g.pointwise() || kept.is_some() { Vec::new() } else { fresh(g.groups * kg * p) };
             for (j, i) in (ci * chunk..((ci + 1) * chunk).min(g.n)).enumerate() {
                 let xi = &x[i * img_in..(i + 1) * img_in];
                 let img_cols = g.groups * kg * p;
@@ -414,8 +449,7 @@ fn backward_weight(g: &Geom, taps: &Taps, x: &[f32], gy: &[f32], kept: Option<&[
                 } else if let Some(k) = kept {
                     &k[i * img_cols..(i + 1) * img_cols]
                 } else {
-                    im2col(g, taps, xi, &mut cols);
-                    &cols
+                    im2col(g, taps, xi, &mut cols)
                 };
                 let gyi = &gy[i * img_out..(i + 1) * img_out];
                 for gi in 0..g.groups {
@@ -445,16 +479,30 @@ fn backward_weight(g: &Geom, taps: &Taps, x: &[f32], gy: &[f32], kept: Option<&[
     total
 }
 
-/// The bias gradient: `gy` (N,OC,OH,OW) summed over N, OH and OW.
+/// The bias gradient: `gy` (N,OC,OH,OW) summed over N, OH and OW, in f64.
 fn backward_bias(g: &Geom, gy: &[f32]) -> Vec<f32> {
     let p = g.p();
     let mut gb = vec![0f64; g.oc];
     for img in gy.chunks(g.oc * p) {
         for (acc, row) in gb.iter_mut().zip(img.chunks(p)) {
-            *acc += row.iter().sum::<f32>() as f64;
+            *acc += sum_f64(row);
         }
     }
     gb.into_iter().map(|v| v as f32).collect()
+}
+
+/// The sum of `v` in f64, in 8 independent lanes: one running sum is a chain of dependent adds
+/// that the compiler may not reorder (it took 3.5% of a thesis learner update).
+fn sum_f64(v: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|&x| f64::from(x)).sum();
+    for c in chunks {
+        for (acc, &x) in lanes.iter_mut().zip(c) {
+            *acc += f64::from(x);
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// The forward custom op; with two arguments (x, w) it has no bias, with three (x, w, b) it has. With
@@ -742,6 +790,12 @@ mod tests {
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
     }
 
+    /// Whether every element is finite (NaN would pass `max_abs_diff`'s comparisons unseen, and
+    /// `fresh` buffers are NaN in tests until written).
+    fn finite(a: &Tensor) -> bool {
+        a.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|v| v.is_finite())
+    }
+
     fn max_abs(a: &Tensor) -> f32 {
         a.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
     }
@@ -751,7 +805,7 @@ mod tests {
 
     /// The last two have outputs at least `TABLE_WIDTH` wide (unfolded row by row); the others
     /// are unfolded through the table.
-    const CASES: [Case; 10] = [
+    const CASES: [Case; 11] = [
         (2, 3, 9, 7, 4, 3, 1, 1, 1, 1),
         (3, 4, 10, 10, 6, 3, 2, 1, 1, 1),
         (1, 3, 8, 9, 5, 3, 1, 2, 2, 1),
@@ -762,6 +816,7 @@ mod tests {
         (5, 8, 16, 16, 16, 3, 2, 1, 1, 1),
         (2, 3, 20, 18, 4, 3, 1, 1, 1, 1),
         (2, 2, 41, 37, 3, 3, 2, 1, 1, 1),
+        (2, 4, 9, 8, 6, 3, 1, 1, 1, 2),
     ];
 
     #[test]
@@ -772,23 +827,27 @@ mod tests {
             let x = Var::from_tensor(&randn(&mut rng, &[n, c, h, w])).unwrap();
             let wt = Var::from_tensor(&randn(&mut rng, &[oc, c / groups, k, k])).unwrap();
             let b = Var::from_tensor(&randn(&mut rng, &[oc])).unwrap();
-            let ours = conv2d(&x, &wt, Some(&b), cfg).unwrap();
-            let theirs = x
-                .conv2d(&wt, padding, stride, dilation, groups)
-                .unwrap()
-                .broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap())
-                .unwrap();
-            assert!(max_abs(&theirs) > 0.1, "case {cfg:?} is degenerate");
-            assert!(max_abs_diff(&ours, &theirs) < 1e-4, "forward differs for {cfg:?}");
-            let r = randn(&mut rng, ours.dims());
-            let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let g_theirs = (&theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, v) in [("x", x.as_tensor()), ("w", wt.as_tensor()), ("b", b.as_tensor())] {
-                let a = g_ours.get(v).unwrap();
-                let e = g_theirs.get(v).unwrap();
-                assert!(max_abs(e) > 0.1, "gradient of {name} is degenerate for {cfg:?}");
-                let d = max_abs_diff(a, e);
-                assert!(d < 1e-3 * (1.0 + max_abs(e)), "grad {name} differs by {d} for {cfg:?}");
+            for bias in [true, false] {
+                let ours = conv2d(&x, &wt, bias.then_some(&b), cfg).unwrap();
+                let mut theirs = x.conv2d(&wt, padding, stride, dilation, groups).unwrap();
+                if bias {
+                    theirs = theirs.broadcast_add(&b.reshape((1, oc, 1, 1)).unwrap()).unwrap();
+                }
+                assert!(max_abs(&theirs) > 0.1, "case {cfg:?} is degenerate");
+                assert!(finite(&ours), "forward is not finite for {cfg:?} (bias {bias})");
+                assert!(max_abs_diff(&ours, &theirs) < 1e-4, "forward differs for {cfg:?} (bias {bias})");
+                let r = randn(&mut rng, ours.dims());
+                let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                let g_theirs = (&theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                let vars = [("x", x.as_tensor()), ("w", wt.as_tensor()), ("b", b.as_tensor())];
+                for (name, v) in vars.into_iter().take(if bias { 3 } else { 2 }) {
+                    let a = g_ours.get(v).unwrap();
+                    let e = g_theirs.get(v).unwrap();
+                    assert!(max_abs(e) > 0.1, "gradient of {name} is degenerate for {cfg:?}");
+                    assert!(finite(a), "gradient of {name} is not finite for {cfg:?} (bias {bias})");
+                    let d = max_abs_diff(a, e);
+                    assert!(d < 1e-3 * (1.0 + max_abs(e)), "grad {name} differs by {d} for {cfg:?} (bias {bias})");
+                }
             }
         }
     }

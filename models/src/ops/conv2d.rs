@@ -239,6 +239,16 @@ fn im2col<'a>(g: &Geom, taps: &Taps, x: &[f32], cols: &'a mut [MaybeUninit<f32>]
                         for (d, v) in drow.iter_mut().zip(&xrow[..len]) {
                             d.write(*v);
                         }
+                    } else if g.stride == 2 {
+                        // every other source: in pairs, which the compiler turns into shuffles
+                        // (a `step_by` copy stays scalar, and was a fifth of a 16 -> 32 channel
+                        // layer's forward pass)
+                        assert!(xrow.len() > (len - 1) * 2, "im2col: a source per tap");
+                        let (body, last) = drow.split_at_mut(len - 1);
+                        for (d, pair) in body.iter_mut().zip(xrow.chunks_exact(2)) {
+                            d.write(pair[0]);
+                        }
+                        last[0].write(xrow[(len - 1) * 2]);
                     } else {
                         assert!(xrow.len() > (len - 1) * g.stride, "im2col: a source per tap");
                         for (d, v) in drow.iter_mut().zip(xrow.iter().step_by(g.stride)) {
@@ -288,6 +298,13 @@ fn col2im(g: &Geom, taps: &Taps, cols: &[f32], x: &mut [MaybeUninit<f32>]) {
                         for (d, s) in xrow[..srow.len()].iter_mut().zip(srow) {
                             *d += s;
                         }
+                    } else if g.stride == 2 && srow.len() > 1 {
+                        // in pairs, as in `im2col`
+                        let (body, last) = srow.split_at(srow.len() - 1);
+                        for (pair, s) in xrow.chunks_exact_mut(2).zip(body) {
+                            pair[0] += s;
+                        }
+                        xrow[body.len() * 2] += last[0];
                     } else {
                         for (d, s) in xrow.iter_mut().step_by(g.stride).zip(srow) {
                             *d += s;

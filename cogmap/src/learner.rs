@@ -55,6 +55,10 @@ pub struct LearnerArgs {
     /// Stop after this many seconds of this sitting (a resumed run starts them again).
     #[arg(long)]
     seconds: Option<f64>,
+    /// Stop as on Ctrl-C (final checkpoint, then exit) when standard input closes: how `cogmap
+    /// train` passes a shutdown on, and how the learner stops if `cogmap train` dies.
+    #[arg(long)]
+    stop_on_stdin_eof: bool,
     /// Seconds between checkpoints.
     #[arg(long, default_value_t = 30.0)]
     checkpoint_secs: f64,
@@ -280,6 +284,13 @@ fn start_evaluator(args: &LearnerArgs, preset: &Preset, learner: &Learner) -> Re
 pub fn run_learner(args: LearnerArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     on_shutdown_signal(stop.clone())?;
+    if args.stop_on_stdin_eof {
+        let stop = stop.clone();
+        on_stdin_eof(move || {
+            tracing::info!("standard input closed: stopping");
+            stop.store(true, Ordering::Release);
+        })?;
+    }
     run_learner_until(args, &stop)
 }
 

@@ -436,6 +436,21 @@ fn stop_children(children: &mut [Child], what: &str) {
     }
 }
 
+/// Waits for the learner to end. Once `interrupted` is set (a signal reached this process, not
+/// necessarily the learner: `kill PID`, `docker stop`), closes the learner's stdin, which asks it
+/// to stop as a signal would: final checkpoint, then exit.
+fn wait_for_learner(learner: &mut Child, interrupted: &AtomicBool) -> Result<std::process::ExitStatus> {
+    loop {
+        if let Some(status) = learner.try_wait().context("waiting for the learner")? {
+            return Ok(status);
+        }
+        if interrupted.load(Ordering::Acquire) && learner.stdin.take().is_some() {
+            tracing::info!(pid = learner.id(), "asking the learner to stop");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// Runs `cogmap train`: one preset's run, or every run of a study (`thesis`).
 pub fn run_train(args: TrainArgs) -> Result<()> {
     if let Some(study) = crate::thesis::Study::by_name(&args.preset) {
@@ -504,6 +519,7 @@ pub fn train_once(
         preset.name.clone(),
         "--seconds".into(),
         seconds.to_string(),
+        "--stop-on-stdin-eof".into(),
     ]);
     if let Some(n) = args.max_updates {
         learner_args.extend(["--max-updates".into(), n.to_string()]);
@@ -515,7 +531,7 @@ pub fn train_once(
     if resume {
         learner_args.push("--resume".into());
     }
-    let mut learner = match spawn(&exe, &learner_args, Stdio::null()) {
+    let mut learner = match spawn(&exe, &learner_args, Stdio::piped()) {
         Ok(l) => l,
         Err(e) => {
             stop_children(&mut env_server, "the env-server");
@@ -541,7 +557,7 @@ pub fn train_once(
         children.push(spawn(&exe, &a, Stdio::piped())?);
     }
     let train_start = Instant::now();
-    let status = learner.wait().context("waiting for the learner")?;
+    let status = wait_for_learner(&mut learner, interrupted)?;
     let train_seconds = train_start.elapsed().as_secs_f64();
     // The actors first, then the server whose environments they drive.
     stop_children(&mut children, "an actor");

@@ -131,6 +131,52 @@ fn train_through_env_server() {
     assert!(!probe.success(), "the env-server {env_service} still answers after cogmap train ended");
 }
 
+/// SIGTERM to `cogmap train` alone (as `kill PID` or `docker stop` send it, not to the process
+/// group as Ctrl-C does) stops the whole run: the learner writes its final checkpoint and every
+/// child is gone, with no evaluation and no summary.
+#[cfg(unix)]
+#[test]
+fn sigterm_to_train_alone_stops_the_learner_with_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let train = cogmap()
+        .args(["train", "--preset", "tiny", "--seconds", "600", "--out"])
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while updates_so_far(&out) < 5 {
+        assert!(start.elapsed() < DEADLINE, "no training within the deadline");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let term = Command::new("kill").args(["-TERM", &train.id().to_string()]).status().unwrap();
+    assert!(term.success());
+    let output = {
+        let mut train = train;
+        let start = Instant::now();
+        while train.try_wait().unwrap().is_none() {
+            if start.elapsed() > DEADLINE {
+                train.kill().unwrap();
+                panic!("cogmap train did not stop after SIGTERM");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        train.wait_with_output().unwrap()
+    };
+    assert!(output.status.success(), "{:?}", output.status);
+    assert!(output.stdout.is_empty(), "an interrupted run prints no summary");
+    assert!(!out.join("summary.json").exists());
+    let checkpoints: Vec<_> = std::fs::read_dir(out.join("checkpoints")).unwrap().collect();
+    assert!(!checkpoints.is_empty(), "the learner wrote no checkpoint");
+    // the learner (and every other child) is gone: nothing writes metrics any more
+    let before = std::fs::metadata(out.join("metrics.jsonl")).unwrap().len();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(std::fs::metadata(out.join("metrics.jsonl")).unwrap().len(), before, "the learner still runs");
+}
+
 /// `cogmap train --preset thesis-tiny`: the study's four runs (settings 1 and 2, on ground truth
 /// and on the predicted representations of two tiny frozen networks), through the env-server,
 /// each evaluated on its two groups; the study's summary and tables are written.

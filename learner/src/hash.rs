@@ -1,79 +1,9 @@
-//! The two checksums the learner's formats use, hand-written to avoid a dependency: XXH64 (the
-//! trajectory-chunk trailer: fast, 64 bits) and CRC-32C with TensorFlow's masking (the framing of
-//! TensorBoard's tfrecord event files).
-
-const P1: u64 = 0x9E37_79B1_85EB_CA87;
-const P2: u64 = 0xC2B2_AE3D_27D4_EB4F;
-const P3: u64 = 0x1656_67B1_9E37_79F9;
-const P4: u64 = 0x85EB_CA77_C2B2_AE63;
-const P5: u64 = 0x27D4_EB2F_1656_67C5;
-
-fn read_u64(b: &[u8]) -> u64 {
-    let mut a = [0u8; 8];
-    a.copy_from_slice(&b[..8]);
-    u64::from_le_bytes(a)
-}
-
-fn read_u32(b: &[u8]) -> u32 {
-    let mut a = [0u8; 4];
-    a.copy_from_slice(&b[..4]);
-    u32::from_le_bytes(a)
-}
-
-fn round(acc: u64, input: u64) -> u64 {
-    acc.wrapping_add(input.wrapping_mul(P2)).rotate_left(31).wrapping_mul(P1)
-}
-
-fn merge(acc: u64, val: u64) -> u64 {
-    (acc ^ round(0, val)).wrapping_mul(P1).wrapping_add(P4)
-}
+//! The two checksums the learner's formats use: XXH64 (the trajectory-chunk trailer: fast, 64
+//! bits; from `xxhash-rust`, as the checkpoints' checksum) and CRC-32C with TensorFlow's masking
+//! (the framing of TensorBoard's tfrecord event files, hand-written: one small table).
 
 /// XXH64 of `data` with `seed` (Yann Collet's xxHash, 64-bit variant).
-pub fn xxh64(data: &[u8], seed: u64) -> u64 {
-    let mut rest = data;
-    let mut h = if data.len() >= 32 {
-        let mut v = [seed.wrapping_add(P1).wrapping_add(P2), seed.wrapping_add(P2), seed, seed.wrapping_sub(P1)];
-        let mut stripes = rest.chunks_exact(32);
-        for stripe in &mut stripes {
-            for (i, lane) in v.iter_mut().enumerate() {
-                *lane = round(*lane, read_u64(&stripe[8 * i..]));
-            }
-        }
-        rest = stripes.remainder();
-        let mut h = v[0]
-            .rotate_left(1)
-            .wrapping_add(v[1].rotate_left(7))
-            .wrapping_add(v[2].rotate_left(12))
-            .wrapping_add(v[3].rotate_left(18));
-        for lane in v {
-            h = merge(h, lane);
-        }
-        h
-    } else {
-        seed.wrapping_add(P5)
-    };
-    h = h.wrapping_add(data.len() as u64);
-    let mut words = rest.chunks_exact(8);
-    for w in &mut words {
-        h ^= round(0, read_u64(w));
-        h = h.rotate_left(27).wrapping_mul(P1).wrapping_add(P4);
-    }
-    rest = words.remainder();
-    if rest.len() >= 4 {
-        h ^= u64::from(read_u32(rest)).wrapping_mul(P1);
-        h = h.rotate_left(23).wrapping_mul(P2).wrapping_add(P3);
-        rest = &rest[4..];
-    }
-    for &b in rest {
-        h ^= u64::from(b).wrapping_mul(P5);
-        h = h.rotate_left(11).wrapping_mul(P1);
-    }
-    h ^= h >> 33;
-    h = h.wrapping_mul(P2);
-    h ^= h >> 29;
-    h = h.wrapping_mul(P3);
-    h ^ (h >> 32)
-}
+pub use xxhash_rust::xxh64::xxh64;
 
 const CRC32C_POLY: u32 = 0x82F6_3B78;
 

@@ -22,8 +22,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::optim::{OptimError, OptimizerState};
 
-/// The format version this code writes and the only one it reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The format version this code writes: 2 checksums each tensor's bytes with XXH64 (version 1
+/// ran FNV-1a over them, byte by byte: 3-4 ms for the default policy's 2.7 MB, on every weight
+/// broadcast and its receipt, about 1% of the learner's and of the actor's time).
+pub const FORMAT_VERSION: u32 = 2;
+
+/// The oldest format version this code reads.
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 
 /// The safetensors metadata key holding the [`Meta`] JSON.
 pub const META_KEY: &str = "cogmap.checkpoint";
@@ -58,13 +63,15 @@ pub enum CheckpointError {
         origin: String,
     },
     /// A format version this code does not know.
-    #[error("checkpoint {origin} has format version {found}; this build reads version {supported}")]
+    #[error(
+        "checkpoint {origin} has format version {found}; this build reads versions {OLDEST_FORMAT_VERSION} to {supported}"
+    )]
     UnsupportedVersion {
         /// The file (or `<memory>`).
         origin: String,
         /// The version in the file.
         found: u32,
-        /// The version this build reads.
+        /// The newest version this build reads.
         supported: u32,
     },
     /// The checkpoint holds another kind of network.
@@ -204,7 +211,8 @@ pub struct Meta {
     /// The optimizer, if its state was saved.
     #[serde(default)]
     pub optimizer: Option<OptimizerMeta>,
-    /// FNV-1a 64 of every tensor (name, dtype, shape, bytes) in name order, as 16 hex digits.
+    /// FNV-1a 64 of every tensor (name, dtype, shape, and the XXH64 of its bytes; in version 1
+    /// the bytes themselves) in name order, as 16 hex digits.
     pub checksum: String,
 }
 
@@ -264,7 +272,7 @@ pub fn encode(
         optimizer =
             Some(OptimizerMeta { kind: opt.kind().to_string(), hyper: opt.hyper_json(), counters: opt.counters() });
     }
-    let mut checksum = Fnv::new();
+    let mut checksum = Fnv::new(FORMAT_VERSION);
     for (name, t) in &tensors {
         checksum.tensor(name, View::dtype(t), t.dims(), &View::data(t));
     }
@@ -414,7 +422,7 @@ impl<'a> Parsed<'a> {
         let Some(version) = version.and_then(|v| u32::try_from(v).ok()) else {
             return Err(corrupt(origin, "metadata has no valid `format_version`"));
         };
-        if version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(CheckpointError::UnsupportedVersion {
                 origin: origin.to_string(),
                 found: version,
@@ -424,7 +432,7 @@ impl<'a> Parsed<'a> {
         let meta: Meta = serde_json::from_value(raw).map_err(|e| corrupt(origin, e))?;
         let mut views: Vec<_> = st.iter().collect();
         views.sort_by(|a, b| a.0.cmp(b.0));
-        let mut checksum = Fnv::new();
+        let mut checksum = Fnv::new(version);
         for (name, view) in views {
             checksum.tensor(name, view.dtype(), view.shape(), view.data());
         }
@@ -482,18 +490,22 @@ fn first_difference(
     }
 }
 
-/// FNV-1a 64 over the tensors' names, dtypes, shapes and bytes.
-struct Fnv(u64);
+/// FNV-1a 64 over the tensors' names, dtypes, shapes and bytes (from format version 2, the XXH64
+/// of the bytes).
+struct Fnv {
+    state: u64,
+    version: u32,
+}
 
 impl Fnv {
-    fn new() -> Self {
-        Self(0xcbf2_9ce4_8422_2325)
+    fn new(version: u32) -> Self {
+        Self { state: 0xcbf2_9ce4_8422_2325, version }
     }
 
     fn bytes(&mut self, bytes: &[u8]) {
         for b in bytes {
-            self.0 ^= u64::from(*b);
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+            self.state ^= u64::from(*b);
+            self.state = self.state.wrapping_mul(0x0000_0100_0000_01b3);
         }
     }
 
@@ -506,11 +518,15 @@ impl Fnv {
             self.bytes(&(*d as u64).to_le_bytes());
         }
         self.bytes(&(data.len() as u64).to_le_bytes());
-        self.bytes(data);
+        if self.version >= 2 {
+            self.bytes(&xxhash_rust::xxh64::xxh64(data, 0).to_le_bytes());
+        } else {
+            self.bytes(data);
+        }
     }
 
     fn hex(&self) -> String {
-        format!("{:016x}", self.0)
+        format!("{:016x}", self.state)
     }
 }
 
@@ -746,9 +762,41 @@ mod tests {
     fn refuses_unknown_format_version() {
         let vm = net(1.0);
         let bytes = encode(KIND, &config(), &vm, &SaveOptions::default()).unwrap();
-        let bytes = with_meta(&bytes, |m| m["format_version"] = json!(2));
+        let bytes = with_meta(&bytes, |m| m["format_version"] = json!(3));
         let err = load_err(&bytes, &config(), &vm);
-        assert_eq!(err.to_string(), "checkpoint ckpt has format version 2; this build reads version 1");
+        assert_eq!(err.to_string(), "checkpoint ckpt has format version 3; this build reads versions 1 to 2");
+    }
+
+    /// The version-1 checksum (FNV-1a over the tensors' bytes themselves) of a checkpoint's tensors.
+    fn checksum_v1(bytes: &[u8]) -> String {
+        let st = SafeTensors::deserialize(bytes).unwrap();
+        let mut views: Vec<_> = st.iter().collect();
+        views.sort_by(|a, b| a.0.cmp(b.0));
+        let mut fnv = Fnv::new(1);
+        for (name, view) in views {
+            fnv.tensor(name, view.dtype(), view.shape(), view.data());
+        }
+        fnv.hex()
+    }
+
+    #[test]
+    fn reads_version_1_checkpoints() {
+        let a = net(2.5);
+        let bytes = encode(KIND, &config(), &a, &SaveOptions::default()).unwrap();
+        let v1 = checksum_v1(&bytes);
+        let old = with_meta(&bytes, |m| {
+            m["format_version"] = json!(1);
+            m["checksum"] = json!(v1);
+        });
+        let b = net(-1.0);
+        let meta = decode_into(&old, "ckpt", KIND, &config(), &b, None).unwrap();
+        assert_eq!(meta.format_version, 1);
+        assert_eq!(var_bits(&a), var_bits(&b));
+        // a version-1 file with the version-2 checksum is refused, and the reverse
+        let wrong = with_meta(&bytes, |m| m["format_version"] = json!(1));
+        assert!(load_err(&wrong, &config(), &b).to_string().contains("checksum"));
+        let wrong = with_meta(&bytes, |m| m["checksum"] = json!(v1));
+        assert!(load_err(&wrong, &config(), &b).to_string().contains("checksum"));
     }
 
     #[test]

@@ -43,7 +43,15 @@ fn finish(child: Child) -> serde_json::Value {
 }
 
 /// [`finish`] with its own deadline.
-fn finish_within(mut child: Child, deadline: Duration) -> serde_json::Value {
+fn finish_within(child: Child, deadline: Duration) -> serde_json::Value {
+    let out = wait_output(child, deadline);
+    assert!(out.status.success(), "{:?}", out.status);
+    let text = String::from_utf8(out.stdout).unwrap();
+    serde_json::from_str(text.lines().last().expect("a JSON line")).unwrap()
+}
+
+/// Waits for `child` to exit (killing it and failing at the deadline) and returns its output.
+fn wait_output(mut child: Child, deadline: Duration) -> std::process::Output {
     let start = Instant::now();
     while child.try_wait().unwrap().is_none() {
         if start.elapsed() > deadline {
@@ -52,10 +60,20 @@ fn finish_within(mut child: Child, deadline: Duration) -> serde_json::Value {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "{:?}", out.status);
-    let text = String::from_utf8(out.stdout).unwrap();
-    serde_json::from_str(text.lines().last().expect("a JSON line")).unwrap()
+    child.wait_with_output().unwrap()
+}
+
+/// `cogmap train --preset tiny --seconds 600` into `out`, with `extra` arguments.
+fn train_tiny(out: &Path, extra: &[&str]) -> Child {
+    cogmap()
+        .args(["train", "--preset", "tiny", "--seconds", "600", "--out"])
+        .arg(out)
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
 }
 
 fn updates_so_far(out: &Path) -> u64 {
@@ -107,14 +125,7 @@ fn killed_actor_and_resumed_learner() {
 fn train_through_env_server() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let train = cogmap()
-        .args(["train", "--preset", "tiny", "--max-updates", "30", "--seconds", "600", "--out"])
-        .arg(&out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let train = train_tiny(&out, &["--max-updates", "30"]);
     let env_service = format!("cogmap-train-{}-env", train.id());
     let summary = finish(train);
     assert_eq!(summary["envs"], "env-server", "{summary}");
@@ -139,14 +150,7 @@ fn train_through_env_server() {
 fn sigterm_to_train_alone_stops_the_learner_with_a_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let train = cogmap()
-        .args(["train", "--preset", "tiny", "--seconds", "600", "--out"])
-        .arg(&out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let train = train_tiny(&out, &[]);
     let start = Instant::now();
     while updates_so_far(&out) < 5 {
         assert!(start.elapsed() < DEADLINE, "no training within the deadline");
@@ -154,18 +158,7 @@ fn sigterm_to_train_alone_stops_the_learner_with_a_checkpoint() {
     }
     let term = Command::new("kill").args(["-TERM", &train.id().to_string()]).status().unwrap();
     assert!(term.success());
-    let output = {
-        let mut train = train;
-        let start = Instant::now();
-        while train.try_wait().unwrap().is_none() {
-            if start.elapsed() > DEADLINE {
-                train.kill().unwrap();
-                panic!("cogmap train did not stop after SIGTERM");
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        train.wait_with_output().unwrap()
-    };
+    let output = wait_output(train, DEADLINE);
     assert!(output.status.success(), "{:?}", output.status);
     assert!(output.stdout.is_empty(), "an interrupted run prints no summary");
     assert!(!out.join("summary.json").exists());

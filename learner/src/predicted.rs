@@ -365,33 +365,32 @@ impl Predictor {
             }
         }
         let keys: Vec<u64> = batch.iter().map(|v| xxh64(v.rgb, 0)).collect();
-        let mut found: Vec<Option<Arc<Prediction>>> = match self.memo.lock() {
+        let found: Vec<Option<Arc<Prediction>>> = match self.memo.lock() {
             Ok(mut m) => keys.iter().map(|&k| m.get(k)).collect(),
             Err(_) => vec![None; batch.len()],
         };
-        let missed: Vec<usize> = (0..batch.len()).filter(|&i| found[i].is_none()).collect();
-        if !missed.is_empty() {
-            let rgbs: Vec<&[u8]> = missed.iter().map(|&i| batch[i].rgb).collect();
-            let fresh = self.run_networks(&rgbs, hw)?;
-            let mut memo = self.memo.lock().ok();
-            for (&i, p) in missed.iter().zip(fresh) {
-                let p = Arc::new(p);
-                if let Some(m) = memo.as_mut() {
-                    m.insert(keys[i], p.clone());
+        let missed: Vec<&[u8]> = found.iter().zip(batch).filter(|(p, _)| p.is_none()).map(|(_, v)| v.rgb).collect();
+        let mut fresh = if missed.is_empty() { Vec::new() } else { self.run_networks(&missed, hw)? }.into_iter();
+        let mut memo = self.memo.lock().ok();
+        let mut out = Vec::with_capacity(batch.len());
+        for ((p, v), &key) in found.into_iter().zip(batch).zip(&keys) {
+            let p = match p {
+                Some(p) => p,
+                None => {
+                    let p = Arc::new(fresh.next().ok_or_else(|| {
+                        candle_core::Error::Msg("the networks returned fewer predictions than views".into())
+                    })?);
+                    if let Some(m) = memo.as_mut() {
+                        m.insert(key, p.clone());
+                    }
+                    p
                 }
-                found[i] = Some(p);
-            }
+            };
+            let map = p.free.iter().map(|&f| f32::from(f)).collect();
+            let mask = p.classes.iter().map(|&c| f32::from(c == v.target)).collect();
+            out.push(vec![map, mask]);
         }
-        Ok(found
-            .iter()
-            .zip(batch)
-            .filter_map(|(p, v)| {
-                let p = p.as_ref()?;
-                let map = p.free.iter().map(|&f| f32::from(f)).collect();
-                let mask = p.classes.iter().map(|&c| f32::from(c == v.target)).collect();
-                Some(vec![map, mask])
-            })
-            .collect())
+        Ok(out)
     }
 
     /// Both networks on sets of cross-views (checked to be `VIEWS` views of `hw` pixels each).

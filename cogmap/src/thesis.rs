@@ -40,7 +40,7 @@ pub const SETTING1_TARGETS: usize = 6;
 /// Setting 1's house must have at least this many usable targets, so that some are new at test.
 const SETTING1_MIN_TARGETS: usize = SETTING1_TARGETS + 3;
 /// Frames each run of the full study trains on.
-pub const FULL_FRAMES: u64 = 8_000_000;
+pub const FULL_FRAMES: u64 = 2_500_000;
 
 /// Training houses of setting 2 (the thesis's 4).
 pub const SETTING2_HOUSES: u64 = 4;
@@ -148,21 +148,33 @@ impl ThesisRun {
     }
 }
 
-/// The thesis's policy size and episodes (1000 steps, the reward of eq. 3.5 alone), 8 M frames of
-/// training per run (about 1.5 hours on 2 cores); the learner's settings are `quick`'s.
+/// Steps of a training episode. The thesis's 1000-step limit stays for evaluation (success
+/// within 1-5x the minimal steps, at most 1000); shorter training episodes restart the search
+/// more often, so that more of the frames are the approach to a seen target that the reward
+/// teaches.
+pub const TRAIN_MAX_STEPS: u32 = 200;
+/// Steps of an evaluation episode (the thesis's maximum).
+pub const EVAL_MAX_STEPS: u32 = 1000;
+/// RMSProp's epsilon for the thesis's policy. Most of its per-weight gradients, under rewards of
+/// at most 2 an episode, are 1e-2 or less; quick's 0.1 inside the square root would make RMSProp
+/// plain SGD with steps tens of times smaller than the learning rate, and the policy barely learnt.
+pub const RMSPROP_EPS: f64 = 1e-5;
+
+/// The thesis's policy size, its reward (eq. 3.5) with quick's success bonus, 200-step training
+/// episodes and 1000-step evaluations, [`FULL_FRAMES`] of training per run (about 22 minutes on 2
+/// cores); the learner's settings are `quick`'s but for [`RMSPROP_EPS`].
 fn full_base() -> Preset {
     let quick = Preset::quick();
     // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.
     let policy = PolicyConfig { variant: PolicyVariant::Ours, ..PolicyConfig::default() };
-    let max_steps = 1000;
     Preset {
-        learner: LearnerConfig { policy, ..quick.learner },
-        episode: EpisodeConfig { max_steps, min_distance: 5, ..EpisodeConfig::default() },
+        learner: LearnerConfig { policy, rmsprop_eps: RMSPROP_EPS, ..quick.learner },
+        episode: EpisodeConfig { max_steps: TRAIN_MAX_STEPS, ..quick.episode },
         train_houses: 1,
         max_frames: Some(FULL_FRAMES),
         // Only bounds a hung sitting: the frame budget ends the run.
         seconds: 24 * 3600,
-        eval: EvalConfig { episodes_per_house: 4, max_steps, ..quick.eval },
+        eval: EvalConfig { episodes_per_house: 4, max_steps: EVAL_MAX_STEPS, ..quick.eval },
         evals: Vec::new(),
         ..quick
     }
@@ -462,7 +474,8 @@ mod tests {
         assert_eq!(p.episode.targets, TargetSet::Any);
         let names: Vec<_> = p.evals.iter().map(|g| (g.name, g.split, g.houses)).collect();
         assert_eq!(names, vec![("new_scenes", Split::Test, 10), ("trained_scenes", Split::Train, SETTING2_HOUSES)]);
-        assert_eq!(p.episode.max_steps, 1000);
+        assert_eq!((p.episode.max_steps, p.eval.max_steps), (TRAIN_MAX_STEPS, EVAL_MAX_STEPS));
+        assert!(p.episode.success_reward > 0.0 && p.learner.rmsprop_eps == RMSPROP_EPS);
         assert_eq!((p.learner.policy.image_size, p.learner.policy.map_size), (64, 32));
     }
 }

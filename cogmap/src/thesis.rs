@@ -356,9 +356,44 @@ fn pretrain_networks(dir: &Path) -> Result<PredictorPaths> {
     Ok(PredictorPaths { mapper: checkpoint("mapper")?, segmenter: checkpoint("segmenter")? })
 }
 
+/// The thesis's own rows of one of Tables 3-1 and 3-2.
+struct ThesisTable {
+    /// The thesis's setting: 1 or 2.
+    setting: u8,
+    /// The evaluation groups, in the table's order.
+    groups: [&'static str; 2],
+    /// The rows cogmap reproduces (a: random, d: ours on predicted, f: ours on ground truth):
+    /// success rates [%] within 1 to 5 times the minimal steps, the first group's then the
+    /// second's.
+    rows: [(&'static str, [f64; 10]); 3],
+}
+
+/// Tables 3-1 and 3-2 of the thesis.
+const THESIS_TABLES: [ThesisTable; 2] = [
+    ThesisTable {
+        setting: 1,
+        groups: ["new_targets", "trained_targets"],
+        rows: [
+            ("a) random", [3.0, 5.4, 7.2, 10.6, 12.4, 3.5, 5.2, 8.2, 10.5, 12.5]),
+            ("d) ours, predicted", [14.2, 24.3, 39.6, 44.5, 47.0, 32.5, 40.8, 45.4, 52.1, 55.0]),
+            ("f) ours, ground truth", [28.0, 40.1, 55.0, 59.2, 63.5, 51.2, 62.3, 70.0, 70.0, 75.5]),
+        ],
+    },
+    ThesisTable {
+        setting: 2,
+        groups: ["new_scenes", "trained_scenes"],
+        rows: [
+            ("a) random", [9.2, 14.8, 18.8, 21.9, 25.6, 7.5, 12.0, 15.5, 18.1, 20.6]),
+            ("d) ours, predicted", [33.0, 39.9, 43.4, 51.6, 55.3, 32.2, 40.0, 45.4, 50.6, 56.5]),
+            ("f) ours, ground truth", [51.2, 63.3, 74.3, 76.0, 77.0, 50.1, 69.0, 72.9, 74.4, 76.2]),
+        ],
+    },
+];
+
 /// The thesis's Tables 3-1 and 3-2 from the runs: per setting, success rates within 1 to 5
 /// times the minimal steps on each evaluation, for random, and the trained policy (greedy and
-/// sampling) on predicted and on ground-truth representations; then SPL and average lengths.
+/// sampling) on predicted and on ground-truth representations, and the thesis's rows for
+/// comparison; then SPL and average lengths.
 fn tables(runs: &[StudyRun]) -> String {
     let mut md =
         String::from("# cogmap thesis study\n\nSuccess rates [%] within n times the minimal steps (n x ms).\n");
@@ -396,6 +431,15 @@ fn tables(runs: &[StudyRun]) -> String {
                 }
             }
             md.push('\n');
+        }
+        for thesis in THESIS_TABLES.iter().filter(|t| t.setting == setting && t.groups[..] == groups[..]) {
+            for (label, rates) in &thesis.rows {
+                let _ = write!(md, "| thesis {label} |");
+                for v in rates {
+                    let _ = write!(md, " {v:.1} |");
+                }
+                md.push('\n');
+            }
         }
         md.push_str("\n| policy |");
         for g in &groups {

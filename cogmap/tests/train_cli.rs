@@ -231,6 +231,7 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(tables.contains("## Setting 1") && tables.contains("## Setting 2"), "{tables}");
     assert!(tables.contains("ours, predicted, greedy") && tables.contains("new_scenes 5 x ms"), "{tables}");
+    assert!(tables.contains("| thesis f) ours, ground truth | 28.0 | 40.1 |"), "{tables}");
 
     // a second start keeps the finished runs instead of training again
     let second = finish_within(study(), Duration::from_secs(120));

@@ -1,6 +1,6 @@
 //! The learning-curve picture: the training loss (smoothed; the raw loss faint) in the upper panel
-//! and the validation metric in the lower one, against the step, with numbered axes. The numbers
-//! behind the picture go to a JSON file beside it.
+//! and the validation metric in the lower one, against the step, with numbered axes, a legend
+//! and the x axis's name. The numbers behind the picture go to a JSON file beside it.
 
 use std::path::Path;
 
@@ -129,8 +129,9 @@ impl Panel {
     }
 }
 
-/// Draws the learning curve of `history` to `png` and its numbers to `json`.
-pub fn write_curve(history: &History, metric: &str, png: &Path, json: &Path) -> Result<CurveData> {
+/// Draws the learning curve of `history` to `png` and its numbers to `json`; `x_label` names
+/// what the x axis counts (the loss's index, which the validation points' steps share).
+pub fn write_curve(history: &History, metric: &str, x_label: &str, png: &Path, json: &Path) -> Result<CurveData> {
     let n = history.loss.len();
     let window = (n / 50).clamp(1, 200);
     let loss = smooth(&history.loss, window);
@@ -142,12 +143,14 @@ pub fn write_curve(history: &History, metric: &str, png: &Path, json: &Path) -> 
         window,
         colours: [LOSS_RAW, LOSS, METRIC],
     };
-    let h = TOP + 2 * PANEL_H + GAP + 30;
+    let h = TOP + 2 * PANEL_H + GAP + 50;
     let mut img = RgbImage::from_pixel(W, h, Rgb([255, 255, 255]));
     let xmax = n.max(val.last().map_or(1, |v| v.0 as usize)).max(1) as f64;
-    // upper panel: loss from 0 to the largest smoothed value (the raw loss is clipped to it)
+    // upper panel: the smoothed loss's range and 0 (the raw loss is clipped to it; an A3C loss
+    // goes negative)
     let lmax = loss.iter().map(|p| p.1).fold(0f64, f64::max).max(1e-6) * 1.05;
-    let top = Panel { y0: TOP, xmax, ymin: 0.0, ymax: lmax };
+    let lmin = loss.iter().map(|p| p.1).fold(0f64, f64::min) * 1.05;
+    let top = Panel { y0: TOP, xmax, ymin: lmin, ymax: lmax };
     top.frame(&mut img);
     let every = n.div_ceil(2000).max(1);
     let raw: Vec<(f64, f64)> = history
@@ -155,7 +158,7 @@ pub fn write_curve(history: &History, metric: &str, png: &Path, json: &Path) -> 
         .iter()
         .enumerate()
         .filter(|(i, _)| i % every == 0)
-        .map(|(i, &l)| ((i + 1) as f64, f64::from(l).min(lmax)))
+        .map(|(i, &l)| ((i + 1) as f64, f64::from(l).clamp(lmin, lmax)))
         .collect();
     for &(x, y) in &raw {
         let p = top.px(x, y);
@@ -174,9 +177,18 @@ pub fn write_curve(history: &History, metric: &str, png: &Path, json: &Path) -> 
         let p = bottom.px(x, y);
         fill(&mut img, p.0 - 2, p.1 - 2, 5, 5, METRIC);
     }
-    // legend swatches: loss (top panel), metric (bottom panel)
-    fill(&mut img, i64::from(W - RIGHT - 30), i64::from(TOP + 8), 20, 8, LOSS);
-    fill(&mut img, i64::from(W - RIGHT - 30), i64::from(TOP + PANEL_H + GAP + 8), 20, 8, METRIC);
+    // legend: loss (top panel), metric (bottom panel), right-aligned; the x axis's name below
+    let legend = |img: &mut RgbImage, y0: u32, text: &str, color: [u8; 3]| {
+        let right = i64::from(W - RIGHT - 8);
+        let tw = i64::from(text_width(text, 2));
+        fill(img, right - tw - 28, i64::from(y0 + 8), 20, 8, color);
+        draw_text(img, right - tw, i64::from(y0 + 7), text, 2, AXIS);
+    };
+    legend(&mut img, TOP, &format!("loss, mean of {window}"), LOSS);
+    legend(&mut img, TOP + PANEL_H + GAP, &metric.replace('_', " "), METRIC);
+    let tw = i64::from(text_width(x_label, 2));
+    let mid = i64::from(LEFT + (W - LEFT - RIGHT) / 2);
+    draw_text(&mut img, mid - tw / 2, i64::from(TOP + 2 * PANEL_H + GAP + 30), x_label, 2, AXIS);
     save_png(&img, png)?;
     let bytes =
         serde_json::to_vec_pretty(&data).map_err(|source| PretrainError::Json { path: json.to_path_buf(), source })?;
@@ -215,11 +227,17 @@ mod tests {
                 .collect(),
         };
         let (png, json) = (dir.path().join("c.png"), dir.path().join("c.json"));
-        let data = write_curve(&history, "m", &png, &json).unwrap();
+        let data = write_curve(&history, "m", "step", &png, &json).unwrap();
         assert_eq!(data.val.len(), 3);
         let img = image::open(&png).unwrap().to_rgb8();
         let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
         assert!(count(LOSS) > 100 && count(METRIC) > 100);
+        // the legend and the x axis's name are written, in the axis colour below the lower panel
+        let below = (TOP + 2 * PANEL_H + GAP + 30..img.height())
+            .flat_map(|y| (0..W).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0 == AXIS)
+            .count();
+        assert!(below > 20, "{below}");
         assert!(json.exists());
     }
 }

@@ -8,9 +8,10 @@ use image::{Rgb, RgbImage};
 
 use crate::error::{PretrainError, Result};
 
-/// 3x5 glyphs of the digits, '.', '-' and 'e' (rows top-down, 3 bits each, MSB left).
+/// 3x5 glyphs (rows top-down, 3 bits each, MSB left) of the digits, the letters (lower case is
+/// drawn as upper case) and the punctuation of plot labels.
 fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
+    Some(match c.to_ascii_uppercase() {
         '0' => [7, 5, 5, 5, 7],
         '1' => [2, 6, 2, 2, 7],
         '2' => [7, 1, 7, 4, 7],
@@ -21,9 +22,43 @@ fn glyph(c: char) -> Option<[u8; 5]> {
         '7' => [7, 1, 1, 1, 1],
         '8' => [7, 5, 7, 5, 7],
         '9' => [7, 5, 7, 1, 7],
+        'A' => [2, 5, 7, 5, 5],
+        'B' => [6, 5, 6, 5, 6],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
+        'G' => [3, 4, 5, 5, 3],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'J' => [1, 1, 1, 5, 2],
+        'K' => [5, 5, 6, 5, 5],
+        'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'Q' => [2, 5, 5, 6, 3],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'X' => [5, 5, 2, 5, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        'Z' => [7, 1, 2, 4, 7],
         '.' => [0, 0, 0, 0, 2],
+        ',' => [0, 0, 0, 2, 4],
+        ':' => [0, 2, 0, 2, 0],
         '-' => [0, 0, 7, 0, 0],
-        'e' => [0, 7, 7, 4, 7],
+        '+' => [0, 2, 7, 2, 0],
+        '=' => [0, 7, 0, 7, 0],
+        '_' => [0, 0, 0, 0, 7],
+        '/' => [1, 1, 2, 4, 4],
+        '%' => [5, 1, 2, 4, 5],
+        '(' => [1, 2, 2, 2, 1],
+        ')' => [4, 2, 2, 2, 4],
         _ => return None,
     })
 }
@@ -33,7 +68,8 @@ pub fn text_width(text: &str, scale: u32) -> u32 {
     text.chars().count() as u32 * 4 * scale
 }
 
-/// Draws `text` (digits, '.', '-', 'e'; other characters leave a gap) with its top-left at (x, y).
+/// Draws `text` with its top-left at (x, y); a character without a glyph (a space, say) leaves
+/// a gap.
 pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, color: [u8; 3]) {
     let s = i64::from(scale);
     for (k, c) in text.chars().enumerate() {
@@ -110,5 +146,17 @@ mod tests {
         let lit = img.pixels().filter(|p| p.0 == [255, 255, 255]).count();
         assert_eq!(lit, 8 + 1 + 11);
         assert_eq!(text_width("1.5", 2), 24);
+    }
+
+    #[test]
+    fn every_letter_has_a_glyph_and_lower_case_draws_as_upper() {
+        let all: Vec<char> = ('A'..='Z').chain('0'..='9').chain(".,:-+=_/%()".chars()).collect();
+        let mut seen = std::collections::HashSet::new();
+        for &c in &all {
+            let g = glyph(c).unwrap_or_else(|| panic!("no glyph for {c:?}"));
+            assert!(seen.insert(g), "{c:?} looks like another glyph");
+            assert_eq!(glyph(c.to_ascii_lowercase()), Some(g));
+        }
+        assert_eq!(glyph(' '), None);
     }
 }

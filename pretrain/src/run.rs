@@ -367,6 +367,7 @@ fn train_and_draw<T: Task>(
     curve::write_curve(
         &trained.history,
         task.primary_metric(),
+        "step",
         &cfg.out.join("curve.png"),
         &cfg.out.join("curve.json"),
     )?;

@@ -28,6 +28,7 @@ use cogmap_learner::LearnerConfig;
 use cogmap_learner::eval::{EvalConfig, EvalReport, load_houses};
 use cogmap_learner::predicted::PredictorPaths;
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::optim::LrSchedule;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -155,20 +156,29 @@ impl ThesisRun {
 pub const TRAIN_MAX_STEPS: u32 = 200;
 /// Steps of an evaluation episode (the thesis's maximum).
 pub const EVAL_MAX_STEPS: u32 = 1000;
-/// RMSProp's epsilon for the thesis's policy. Most of its per-weight gradients, under rewards of
-/// at most 2 an episode, are 1e-2 or less; quick's 0.1 inside the square root would make RMSProp
-/// plain SGD with steps tens of times smaller than the learning rate, and the policy barely learnt.
+/// RMSProp's epsilon for the thesis's policy. Its per-weight gradients are mostly 1e-2 or less (a
+/// gradient norm of about 5 over its ~690k weights in setting 1); quick's 0.1 inside the square
+/// root made RMSProp plain SGD with steps tens of times smaller than the learning rate, and the
+/// policy barely learnt.
 pub const RMSPROP_EPS: f64 = 1e-5;
+/// The learning rate for the thesis's policy: with [`RMSPROP_EPS`] quick's 7e-4 learnt setting 2
+/// within 0.5 M frames and then collapsed (entropy 0.3, success below random's by 2.5 M frames).
+pub const LEARNING_RATE: f64 = 2.5e-4;
 
 /// The thesis's policy size, its reward (eq. 3.5) with quick's success bonus, 200-step training
 /// episodes and 1000-step evaluations, [`FULL_FRAMES`] of training per run (about 22 minutes on 2
-/// cores); the learner's settings are `quick`'s but for [`RMSPROP_EPS`].
+/// cores); the learner's settings are `quick`'s but for [`RMSPROP_EPS`] and [`LEARNING_RATE`].
 fn full_base() -> Preset {
     let quick = Preset::quick();
     // The mapper's defaults: 64 x 64 views, a 32 x 32 map over 3.2 m.
     let policy = PolicyConfig { variant: PolicyVariant::Ours, ..PolicyConfig::default() };
     Preset {
-        learner: LearnerConfig { policy, rmsprop_eps: RMSPROP_EPS, ..quick.learner },
+        learner: LearnerConfig {
+            policy,
+            rmsprop_eps: RMSPROP_EPS,
+            lr: LrSchedule::Constant { lr: LEARNING_RATE },
+            ..quick.learner
+        },
         episode: EpisodeConfig { max_steps: TRAIN_MAX_STEPS, ..quick.episode },
         train_houses: 1,
         max_frames: Some(FULL_FRAMES),
@@ -520,6 +530,7 @@ mod tests {
         assert_eq!(names, vec![("new_scenes", Split::Test, 10), ("trained_scenes", Split::Train, SETTING2_HOUSES)]);
         assert_eq!((p.episode.max_steps, p.eval.max_steps), (TRAIN_MAX_STEPS, EVAL_MAX_STEPS));
         assert!(p.episode.success_reward > 0.0 && p.learner.rmsprop_eps == RMSPROP_EPS);
+        assert_eq!(p.learner.lr, LrSchedule::Constant { lr: LEARNING_RATE });
         assert_eq!((p.learner.policy.image_size, p.learner.policy.map_size), (64, 32));
     }
 }

@@ -673,15 +673,24 @@ mod tests {
     #[test]
     fn the_learning_curve_is_drawn_from_the_metrics_and_names_its_frames() {
         let dir = tempfile::tempdir().unwrap();
+        let template: serde_json::Value = serde_json::from_str(r#"{"elapsed_secs":0.0,"version":0,"updates":0,"frames":0,"episodes":0,"frames_per_sec":2000.0,"updates_per_sec":6.0,"lag_min":1.0,"lag_mean":1.0,"lag_max":1.0,"episode_return":0.5,"episode_length":150.0,"success_rate":0.0,"loss_total":0.0,"loss_value":1.0,"loss_policy":0.1,"entropy":1.7,"grad_norm":9.0,"lr":0.0007,"mean_rho":1.0,"queue_depth":4,"connected_actors":1,"dropped_stale":0,"refused_invalid":0,"duplicates":0,"undecodable":0,"eval_update":null,"eval_success_within_ms":null,"eval_spl":null,"eval_average_length":null,"eval_episodes":null}"#).unwrap();
         let mut lines = String::new();
         for k in 1..=40u32 {
-            let line = r#"{"elapsed_secs":K,"version":K,"updates":K,"frames":F,"episodes":K,"frames_per_sec":2000.0,"updates_per_sec":6.0,"lag_min":1.0,"lag_mean":1.0,"lag_max":1.0,"episode_return":0.5,"episode_length":150.0,"success_rate":S,"loss_total":L,"loss_value":1.0,"loss_policy":0.1,"entropy":1.7,"grad_norm":9.0,"lr":0.0007,"mean_rho":1.0,"queue_depth":4,"connected_actors":1,"dropped_stale":0,"refused_invalid":0,"duplicates":0,"undecodable":0,"eval_update":null,"eval_success_within_ms":null,"eval_spl":null,"eval_average_length":null,"eval_episodes":null}"#;
-            let line = line
-                .replace("F", &(k * 64_000).to_string())
-                .replace("S", &format!("{:.3}", f64::from(k) / 80.0))
-                .replace("L", &format!("{:.3}", 10.0 / f64::from(k) - 1.0))
-                .replace("K", &k.to_string());
-            lines.push_str(&line);
+            let mut line = template.clone();
+            for (field, value) in [
+                ("elapsed_secs", serde_json::json!(k)),
+                ("version", k.into()),
+                ("updates", k.into()),
+                ("episodes", k.into()),
+                ("frames", (k * 64_000).into()),
+                ("success_rate", (f64::from(k) / 80.0).into()),
+                ("loss_total", (10.0 / f64::from(k) - 1.0).into()),
+            ] {
+                line[field] = value;
+            }
+            // every line is a snapshot the learner could have written
+            assert!(serde_json::from_value::<MetricsSnapshot>(line.clone()).is_ok());
+            lines.push_str(&line.to_string());
             lines.push('\n');
         }
         lines.push_str("not json: skipped\n");
@@ -690,11 +699,9 @@ mod tests {
         let json: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.path().join("learning_curve.json")).unwrap()).unwrap();
         assert_eq!(json["metric"], "training_success_rate");
+        assert_eq!(json["x_label"], "metrics window (2.56 M frames in all)");
         assert_eq!((json["val"].as_array().unwrap().len(), json["val"][39][1].as_f64()), (40, Some(0.5)));
         let img = image::open(dir.path().join("learning_curve.png")).unwrap().to_rgb8();
         assert!(img.width() > 0 && img.height() > 0);
-        if let Ok(keep) = std::env::var("COGMAP_KEEP_CURVE") {
-            std::fs::copy(dir.path().join("learning_curve.png"), keep).unwrap();
-        }
     }
 }

@@ -28,6 +28,8 @@ const AXIS: [u8; 3] = [60, 60, 60];
 pub struct CurveData {
     /// The validation metric of the lower panel.
     pub metric: String,
+    /// What the x axis counts.
+    pub x_label: String,
     /// (step, smoothed loss) points of the upper panel.
     pub loss: Vec<(u64, f64)>,
     /// (step, metric) points of the lower panel.
@@ -138,6 +140,7 @@ pub fn write_curve(history: &History, metric: &str, x_label: &str, png: &Path, j
     let val: Vec<(u64, f64)> = history.val.iter().filter_map(|v| v.metrics.get(metric).map(|&m| (v.step, m))).collect();
     let data = CurveData {
         metric: metric.to_string(),
+        x_label: x_label.to_string(),
         loss: loss.clone(),
         val: val.clone(),
         window,
@@ -232,7 +235,7 @@ mod tests {
         let img = image::open(&png).unwrap().to_rgb8();
         let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
         assert!(count(LOSS) > 100 && count(METRIC) > 100);
-        // the legend and the x axis's name are written, in the axis colour below the lower panel
+        // the x axis's name is written, in the axis colour below the lower panel's tick labels
         let below = (TOP + 2 * PANEL_H + GAP + 30..img.height())
             .flat_map(|y| (0..W).map(move |x| (x, y)))
             .filter(|&(x, y)| img.get_pixel(x, y).0 == AXIS)

@@ -1,11 +1,13 @@
 //! A fixed rendering workload for profilers (callgrind, perf): the frames of `cogmap bench env`
 //! (64x64 RGB + depth + semantics of grid-state views in training houses 0..4, one thread).
 //!
-//! `cargo run --release -p cogmap-env --example render_profile -- [frames] [simd] [check]`
+//! `cargo run --release -p cogmap-env --example render_profile -- [frames] [simd] [check] [poses=N]`
 //! renders `frames` (default 2000) views with the fastest kernels (`best`), or `scalar`, `sse2` or `avx2`;
 //! with `check` it then renders the 4096 poses once more and prints a hash of every byte, so that
 //! builds can be compared. Besides frames per wall-clock second it prints frames per second of the
-//! thread's CPU time, which a loaded machine disturbs less.
+//! thread's CPU time, which a loaded machine disturbs less. `poses=N` cycles through only the
+//! first N poses: with few, the branch predictor learns every branch of the frame, so the
+//! difference to the full set is what mispredicted branches cost.
 
 use std::sync::Arc;
 
@@ -28,7 +30,19 @@ fn main() -> Result<(), String> {
         Some("avx2") => Simd::Avx2,
         Some(other) => return Err(format!("unknown kernels {other:?} (scalar, sse2, avx2)")),
     };
-    let check = args.next().as_deref() == Some("check");
+    let (mut check, mut cycle) = (false, 4096);
+    for a in args {
+        match a.split_once('=') {
+            None if a == "check" => check = true,
+            Some(("poses", n)) => {
+                cycle = n.parse().map_err(|e| format!("poses {n:?} is not a count: {e}"))?;
+                if !(1..=4096).contains(&cycle) {
+                    return Err(format!("poses={cycle} must be 1..=4096"));
+                }
+            }
+            _ => return Err(format!("unknown argument {a:?} (check, poses=N)")),
+        }
+    }
     let camera = Camera::default();
     let mut worlds = Vec::new();
     for i in 0..4 {
@@ -50,7 +64,7 @@ fn main() -> Result<(), String> {
     let mut frame = Frame::new(camera.width, camera.height);
     let (t, cpu) = (std::time::Instant::now(), cpu_secs());
     for k in 0..frames {
-        let (h, pose) = poses[k % poses.len()];
+        let (h, pose) = poses[k % cycle];
         renderers[h].render(pose, &mut frame);
     }
     let secs = t.elapsed().as_secs_f64();

@@ -162,7 +162,8 @@ pub const EVAL_MAX_STEPS: u32 = 1000;
 /// policy barely learnt.
 pub const RMSPROP_EPS: f64 = 1e-5;
 /// The learning rate for the thesis's policy: with [`RMSPROP_EPS`] quick's 7e-4 learnt setting 2
-/// within 0.5 M frames and then collapsed (entropy 0.3, success below random's by 2.5 M frames).
+/// within 0.5 M frames and then collapsed (entropy 0.3, success no better than random's by 2.5 M
+/// frames).
 pub const LEARNING_RATE: f64 = 2.5e-4;
 
 /// The thesis's policy size, its reward (eq. 3.5) with quick's success bonus, 200-step training

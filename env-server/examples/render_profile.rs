@@ -17,6 +17,9 @@ use cogmap_env::render::{Camera, Frame, Pose, Renderer, Simd};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The poses of the workload (as many as `cogmap bench env` cycles through).
+const POSES: usize = 4096;
+
 fn main() -> Result<(), String> {
     let mut args = std::env::args().skip(1);
     let frames: usize = match args.next() {
@@ -30,14 +33,14 @@ fn main() -> Result<(), String> {
         Some("avx2") => Simd::Avx2,
         Some(other) => return Err(format!("unknown kernels {other:?} (scalar, sse2, avx2)")),
     };
-    let (mut check, mut cycle) = (false, 4096);
+    let (mut check, mut cycle) = (false, POSES);
     for a in args {
         match a.split_once('=') {
             None if a == "check" => check = true,
             Some(("poses", n)) => {
                 cycle = n.parse().map_err(|e| format!("poses {n:?} is not a count: {e}"))?;
-                if !(1..=4096).contains(&cycle) {
-                    return Err(format!("poses={cycle} must be 1..=4096"));
+                if !(1..=POSES).contains(&cycle) {
+                    return Err(format!("poses={cycle} must be 1..={POSES}"));
                 }
             }
             _ => return Err(format!("unknown argument {a:?} (check, poses=N)")),
@@ -54,7 +57,7 @@ fn main() -> Result<(), String> {
     let renderers: Vec<Renderer> =
         worlds.iter().map(|w| Renderer::new(w.scene().clone(), camera).with_simd(simd)).collect();
     let free: Vec<Vec<_>> = worlds.iter().map(|w| w.nav().free_states().collect()).collect();
-    let poses: Vec<(usize, Pose)> = (0..4096)
+    let poses: Vec<(usize, Pose)> = (0..POSES)
         .map(|_| {
             let h = rng.random_range(0..worlds.len());
             let s = free[h][rng.random_range(0..free[h].len())];

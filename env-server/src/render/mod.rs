@@ -654,12 +654,24 @@ impl Renderer {
         for c in 0..w {
             let Scratch { crossings, dirs, spans, key, ends, rooms, depth, pix, stride, .. } = s;
             let (dir, (a, b)) = (dirs[c], spans[c]);
-            let crossings = &crossings[a as usize..b as usize];
             let o = c * *stride;
-            let (depth, pix) = (&mut depth[o..o + h + PAD], &mut pix[o..o + h + PAD]);
+            // a column that crosses the same boxes at the same depths as the column before it
+            // (a face square to the view: common, since the agent turns in quarter turns) has the
+            // same rows: its keys and run ends are still in `key` and `ends`
+            let same = c > 0 && {
+                let (pa, pb) = spans[c - 1];
+                same_crossings(&crossings[pa as usize..pb as usize], &crossings[a as usize..b as usize])
+            };
+            let crossings = &crossings[a as usize..b as usize];
             let (key, rooms, ends) = (&mut key[..*stride + PAD], &mut rooms[..h + PAD], &mut ends[..h.div_ceil(64)]);
-            self.fill_rows(l, h, crossings, depth, key);
-            shade::run_ends(l, key, h, ends);
+            if same {
+                let n = h.div_ceil(L::N) * L::N;
+                depth.copy_within(o - *stride..o - *stride + n, o);
+            } else {
+                self.fill_rows(l, h, crossings, &mut depth[o..o + h + PAD], key);
+                shade::run_ends(l, key, h, ends);
+            }
+            let (depth, pix) = (&depth[o..o + h + PAD], &mut pix[o..o + h + PAD]);
             self.shade_column::<L, RGB>(l, h, pose, dir, tex, key, ends, depth, rooms, pix);
         }
     }
@@ -887,6 +899,18 @@ impl Renderer {
             }
         }
     }
+}
+
+/// Whether two columns cross the same boxes at the same depths (bit for bit).
+#[inline(always)]
+fn same_crossings(a: &[Crossing], b: &[Crossing]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(p, q)| {
+            p.index == q.index
+                && p.face == q.face
+                && p.t_in.to_bits() == q.t_in.to_bits()
+                && p.t_out.to_bits() == q.t_out.to_bits()
+        })
 }
 
 /// Where a ray from `pose` with inverse direction `inv` enters and leaves a footprint `fp` (min

@@ -143,6 +143,8 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
         }
     }
     let frames_per_sec = args.frames as f64 / t.elapsed().as_secs_f64();
+    // the renderer's kernels (the figure depends on them: see README, Benchmarks)
+    let simd = renderers.first().map_or(String::new(), |r| format!("{:?}", r.simd()).to_lowercase());
     pb.finish_and_clear();
     eprintln!("frames_per_sec_per_core: {frames_per_sec:.0} (64x64 RGB + depth + semantics, checksum {checksum})");
 
@@ -186,6 +188,7 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
         "ipc_steps_per_sec": ipc_steps.round(),
         "ipc_over_grpc": (ipc_steps / grpc_steps * 100.0).round() / 100.0,
         "resolution": [camera.width, camera.height],
+        "simd": simd,
         "batch": BATCH,
         "threads": rayon::current_num_threads(),
         "houses": args.houses,

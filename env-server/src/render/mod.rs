@@ -14,6 +14,10 @@
 //! with the class in the top byte), the rooms under floor and ceiling pixels are looked up eight at
 //! a time, and one transpose at the end writes the row-major frame. All kernels give identical
 //! bytes.
+//!
+//! A column that crosses the same boxes at the same depths as the column before it (a face
+//! square to the view, common since the agent turns in quarter turns) keeps that column's rows
+//! and only shades them again.
 
 mod lanes;
 mod shade;

@@ -294,7 +294,10 @@ struct Item {
     full: bool,
 }
 
-/// The boxes bucketed by `GRID_CELL` cells of the floor plan, each cell's in box order.
+/// The boxes bucketed by `GRID_CELL` cells of the floor plan, each cell's in box order. The grid
+/// has one cell of margin on every side (cell `(gx, gy)` starts at `(gx - 1, gy - 1) * GRID_CELL`),
+/// so that the parts of boxes that stick out of the floor plan (the outer walls' thickness) lie in
+/// cells of their own, which a ray from outside the house walks through.
 #[derive(Clone, Debug)]
 struct Grid {
     nx: usize,
@@ -306,11 +309,11 @@ struct Grid {
 
 impl Grid {
     fn new(scene: &Scene) -> Grid {
-        let nx = (scene.width / GRID_CELL).ceil().max(1.0) as usize;
-        let ny = (scene.depth / GRID_CELL).ceil().max(1.0) as usize;
+        let nx = (scene.width / GRID_CELL).ceil().max(1.0) as usize + 2;
+        let ny = (scene.depth / GRID_CELL).ceil().max(1.0) as usize + 2;
         let mut buckets: Vec<Vec<Item>> = vec![Vec::new(); nx * ny];
         for (bi, b) in scene.boxes.iter().enumerate() {
-            let cell = |v: f32, n: usize| ((v / GRID_CELL).floor().max(0.0) as usize).min(n - 1);
+            let cell = |v: f32, n: usize| (((v / GRID_CELL).floor() + 1.0).max(0.0) as usize).min(n - 1);
             let (x0, y0, x1, y1) = (cell(b.min[0], nx), cell(b.min[1], ny), cell(b.max[0], nx), cell(b.max[1], ny));
             let item = Item {
                 fp: [b.min[0], b.min[1], b.max[0], b.max[1]],
@@ -727,10 +730,10 @@ impl Renderer {
         crossings.clear();
         dirs.clear();
         spans.clear();
-        let (gx0, gy0) = (i64::from(ifloor(pose.x / GRID_CELL)), i64::from(ifloor(pose.y / GRID_CELL)));
+        let (gx0, gy0) = (i64::from(ifloor(pose.x / GRID_CELL)) + 1, i64::from(ifloor(pose.y / GRID_CELL)) + 1);
         let (nx, ny) = (grid.nx as i64, grid.ny as i64);
         let inside = gx0 >= 0 && gy0 >= 0 && gx0 < nx && gy0 < ny;
-        let next_bound = |g: i64, step: i64| (g + i64::from(step > 0)) as f32 * GRID_CELL;
+        let next_bound = |g: i64, step: i64| (g - 1 + i64::from(step > 0)) as f32 * GRID_CELL;
         for &cx in &self.col_x[..self.camera.width] {
             let dir = [fwd[0] + cx * right[0], fwd[1] + cx * right[1]];
             dirs.push(dir);

@@ -226,6 +226,12 @@ fn the_column_renderer_agrees_with_a_per_pixel_ray_caster() {
                 if k % 2 == 1 {
                     pose.yaw = rng.random_range(0.0..std::f32::consts::TAU);
                 }
+                if k % 10 == 4 {
+                    // outside the house, looking in: rays that enter through the outer walls'
+                    // corners, which stick out of the floor plan
+                    pose.x = -1.5;
+                    pose.yaw = rng.random_range(-1.2..1.2);
+                }
                 r.render(pose, &mut f);
                 let (depth, class) = reference(world.scene(), &cam, pose);
                 for p in 0..depth.len() {
@@ -445,9 +451,10 @@ fn output_hash(simd: Simd) -> u64 {
     h
 }
 
-/// The hash of the renderer's output before the speed work of issue 2: every optimisation must
-/// keep the bytes.
-const OUTPUT_HASH: u64 = 0x17da_e502_416c_9e4b;
+/// The hash of the renderer's output: every optimisation must keep the bytes. Recorded before
+/// the speed work of issue 2 (0x17da_e502_416c_9e4b) and changed once since, when the bucket grid
+/// gained its margin: views from outside the house used to miss the outer walls' corners.
+const OUTPUT_HASH: u64 = 0xa4e8_076e_d6fd_1bb2;
 
 #[test]
 fn every_backend_renders_the_recorded_bytes() {

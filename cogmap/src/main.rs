@@ -6,6 +6,7 @@ mod dataset;
 mod learner;
 mod pretrain;
 mod render;
+mod report;
 mod serve;
 mod thesis;
 mod train;
@@ -48,7 +49,17 @@ enum Command {
     Train(train::TrainArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {}", report::render(&e));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> anyhow::Result<()> {
     // candle's own element-wise worker threads spin while they wait; beside rayon's pool on a
     // small machine that costs more than it gains, so they are off unless the user asks for them.
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {

@@ -91,7 +91,11 @@ fn a_bad_house_file_is_refused_clearly_and_nothing_is_overwritten() {
     std::fs::write(&bad, b"{ not json").unwrap();
     let run = cogmap().args(["render", "--house"]).arg(&bad).arg("--out").arg(&out).output().unwrap();
     assert!(!run.status.success());
-    assert!(String::from_utf8_lossy(&run.stderr).contains("JSON"));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("JSON"), "unclear error: {err}");
+    // the parser's words come once, not once per error of the chain
+    let detail = err.split("invalid house JSON: ").nth(1).and_then(|d| d.lines().next()).unwrap_or_default();
+    assert!(!detail.is_empty() && err.matches(detail).count() == 1, "repeated error: {err}");
     let after = files(&out);
     assert!(differing(&before, &after).is_empty(), "a refused house must leave the earlier output untouched");
 }

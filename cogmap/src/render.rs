@@ -48,7 +48,7 @@ pub struct RenderArgs {
     /// Horizontal field of view in degrees.
     #[arg(long, default_value_t = 90.0)]
     pub hfov: f32,
-    /// Camera height in metres.
+    /// Camera height in metres (below the house's ceiling).
     #[arg(long, default_value_t = 0.9)]
     pub eye_height: f32,
     /// Cells per side of the top-down maps.
@@ -78,7 +78,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         (None, None, None) => bail!("give --seed S, --house FILE.json or --split NAME --index I"),
     };
     let camera = Camera { width: args.width, height: args.height, hfov_deg: args.hfov, eye_height: args.eye_height };
-    camera.validate().map_err(anyhow::Error::msg).context("invalid camera")?;
+    camera.validate_in(house.wall_height).map_err(anyhow::Error::msg).context("invalid camera")?;
     let spec = MapSpec { extent: args.map_extent, cells: args.map_size };
     spec.validate().map_err(anyhow::Error::msg).context("invalid map size")?;
     let zoom = args.zoom.clamp(1, 16);

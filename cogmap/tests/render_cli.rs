@@ -99,3 +99,14 @@ fn a_bad_house_file_is_refused_clearly_and_nothing_is_overwritten() {
     let after = files(&out);
     assert!(differing(&before, &after).is_empty(), "a refused house must leave the earlier output untouched");
 }
+
+#[test]
+fn a_camera_above_the_ceiling_is_refused_before_anything_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let run = cogmap().args(["render", "--seed", "6", "--eye-height", "3.5", "--out"]).arg(&out).output().unwrap();
+    assert!(!run.status.success());
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("eye height 3.5 m") && err.contains("ceiling"), "unclear error: {err}");
+    assert!(!out.exists(), "a refused camera must write nothing");
+}

@@ -432,7 +432,7 @@ pub struct Env {
 impl Env {
     /// An environment seeded with `seed`; it starts its first episode (episode 0).
     pub fn new(world: Arc<World>, camera: Camera, config: EpisodeConfig, seed: u64) -> Result<Env, EnvError> {
-        camera.validate().map_err(EnvError::Config)?;
+        camera.validate_in(world.scene.wall_height).map_err(EnvError::Config)?;
         if config.max_steps == 0 {
             return Err(EnvError::Config("max_steps must be at least 1".into()));
         }
@@ -953,6 +953,15 @@ mod tests {
         ));
         let cam = Camera { width: 0, ..Camera::default() };
         assert!(matches!(Env::new(world.clone(), cam, EpisodeConfig::default(), 0), Err(EnvError::Config(_))));
+        // an eye at or above the ceiling would see the ceiling below the horizon
+        let wall = world.scene.wall_height;
+        for eye in [wall, wall + 0.5] {
+            let cam = Camera { eye_height: eye, ..camera };
+            match Env::new(world.clone(), cam, EpisodeConfig::default(), 0) {
+                Err(EnvError::Config(m)) => assert!(m.contains("ceiling"), "{m}"),
+                other => panic!("eye height {eye} m in a house {wall} m high: {:?}", other.map(|_| ())),
+            }
+        }
         let mut house = two_room_house(true);
         house.objects.clear();
         let world = Arc::new(World::new(house).unwrap());

@@ -74,6 +74,19 @@ impl Camera {
         }
         Ok(())
     }
+
+    /// `validate`, and that the eye is below the ceiling of a house whose walls are
+    /// `wall_height` m high (above it the ceiling would lie below the horizon, at negative depth).
+    pub fn validate_in(&self, wall_height: f32) -> Result<(), String> {
+        self.validate()?;
+        if !wall_height.is_finite() || self.eye_height >= wall_height {
+            return Err(format!(
+                "eye height {} m must be below the house's ceiling at {wall_height} m",
+                self.eye_height
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// A camera pose on the floor plan.

@@ -50,19 +50,19 @@ pub struct ModelsBenchArgs {
     #[arg(long)]
     json: bool,
     /// Timed training steps (after warm-up); the medians are reported.
-    #[arg(long, default_value_t = 20, value_parser = count)]
+    #[arg(long, default_value_t = 20, value_parser = crate::args::count)]
     steps: usize,
     /// Threads (default: every core).
-    #[arg(long, value_parser = count)]
+    #[arg(long, value_parser = crate::args::count)]
     threads: Option<usize>,
     /// Skip the stock-candle side of the comparison (it is ~5x slower).
     #[arg(long)]
     no_stock: bool,
     /// Samples per batch of the per-network throughput runs.
-    #[arg(long, default_value_t = 32, value_parser = count)]
+    #[arg(long, default_value_t = 32, value_parser = crate::args::count)]
     batch: usize,
     /// Timed passes per network and thread count (after one warm-up); medians are reported.
-    #[arg(long, default_value_t = 5, value_parser = count)]
+    #[arg(long, default_value_t = 5, value_parser = crate::args::count)]
     iters: usize,
     /// Skip the per-network throughput runs (only the reference net).
     #[arg(long)]
@@ -76,35 +76,17 @@ pub struct EnvBenchArgs {
     #[arg(long)]
     json: bool,
     /// Frames rendered for `frames_per_sec_per_core`.
-    #[arg(long, default_value_t = 40_000, value_parser = count)]
+    #[arg(long, default_value_t = 40_000, value_parser = crate::args::count)]
     frames: usize,
     /// Environment steps (4 views each) for `steps_per_sec_per_core`.
-    #[arg(long, default_value_t = 5_000, value_parser = count)]
+    #[arg(long, default_value_t = 5_000, value_parser = crate::args::count)]
     steps: usize,
     /// Batches of 16 environments stepped through each transport.
-    #[arg(long, default_value_t = 400, value_parser = count)]
+    #[arg(long, default_value_t = 400, value_parser = crate::args::count)]
     batches: usize,
     /// Training houses the workload cycles through.
     #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..))]
     houses: u64,
-}
-
-/// Parses a workload count, which must be at least 1: a benchmark of nothing measures nothing.
-fn count(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(e.to_string()),
-    }
-}
-
-/// Parses a duration in seconds, which must be positive and finite.
-fn positive_secs(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
-        Ok(x) => Err(format!("{x} is not a positive number of seconds")),
-        Err(e) => Err(e.to_string()),
-    }
 }
 
 /// Runs a benchmark.
@@ -372,17 +354,17 @@ pub struct TransportBenchArgs {
     #[arg(long)]
     json: bool,
     /// Chunk payload sizes in bytes (1 MiB is always measured: the headline figures use it).
-    #[arg(long, value_delimiter = ',', default_value = "65536,1048576,4194304", value_parser = count)]
+    #[arg(long, value_delimiter = ',', default_value = "65536,1048576,4194304", value_parser = crate::args::count)]
     chunk_sizes: Vec<usize>,
     /// Seconds of back-to-back sends per transport and size (plus a short warm-up and the
     /// one-chunk-at-a-time round trips).
-    #[arg(long, default_value_t = 3.0, value_parser = positive_secs)]
+    #[arg(long, default_value_t = 3.0, value_parser = crate::args::positive_secs)]
     seconds: f64,
     /// Unacknowledged chunks an actor keeps in flight.
-    #[arg(long, default_value_t = 4, value_parser = count)]
+    #[arg(long, default_value_t = 4, value_parser = crate::args::count)]
     window: usize,
     /// One-chunk-at-a-time round trips per size for the latency figures.
-    #[arg(long, default_value_t = 200, value_parser = count)]
+    #[arg(long, default_value_t = 200, value_parser = crate::args::count)]
     rtt_samples: usize,
     /// Internal: run as the draining learner child ("ipc" or "grpc").
     #[arg(long, hide = true)]

@@ -1,6 +1,7 @@
 //! `cogmap`: one command line for every role of the system.
 
 mod actor;
+mod args;
 mod bench;
 mod dataset;
 mod learner;

@@ -82,8 +82,6 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let spec = MapSpec { extent: args.map_extent, cells: args.map_size };
     spec.validate().map_err(anyhow::Error::msg).context("invalid map size")?;
     let zoom = args.zoom.clamp(1, 16);
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    house.save(&args.out.join("house.json")).context("writing house.json")?;
 
     let targets = match &args.target {
         Some(name) => {
@@ -95,6 +93,9 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let config = EpisodeConfig { targets, ..EpisodeConfig::default() };
     let env = cogmap_env::episode::Env::new(world.clone(), camera, config, args.episode_seed)
         .context("starting an episode in the house")?;
+    // every input is checked: only now is anything written
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    house.save(&args.out.join("house.json")).context("writing house.json")?;
     let start = env.state();
     let target = env.target();
     let (w, h) = (camera.width, camera.height);

@@ -101,12 +101,20 @@ fn a_bad_house_file_is_refused_clearly_and_nothing_is_overwritten() {
 }
 
 #[test]
-fn a_camera_above_the_ceiling_is_refused_before_anything_is_written() {
+fn a_bad_camera_or_target_is_refused_before_anything_is_written() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
-    let run = cogmap().args(["render", "--seed", "6", "--eye-height", "3.5", "--out"]).arg(&out).output().unwrap();
-    assert!(!run.status.success());
-    let err = String::from_utf8_lossy(&run.stderr);
-    assert!(err.contains("eye height 3.5 m") && err.contains("ceiling"), "unclear error: {err}");
-    assert!(!out.exists(), "a refused camera must write nothing");
+    let cases: [(&[&str], &[&str]); 3] = [
+        (&["--eye-height", "3.5"], &["eye height 3.5 m", "ceiling"]),
+        (&["--target", "unicorn"], &["unknown target category", "unicorn"]),
+        // seed 6's house has no piano: not a target there
+        (&["--target", "piano"], &["piano", "not a target"]),
+    ];
+    for (extra, words) in cases {
+        let run = cogmap().args(["render", "--seed", "6"]).args(extra).arg("--out").arg(&out).output().unwrap();
+        assert!(!run.status.success(), "{extra:?} was accepted");
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert!(words.iter().all(|w| err.contains(w)), "{extra:?}: unclear error: {err}");
+        assert!(!out.exists(), "{extra:?}: a refused render must write nothing");
+    }
 }

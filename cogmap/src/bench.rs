@@ -50,19 +50,19 @@ pub struct ModelsBenchArgs {
     #[arg(long)]
     json: bool,
     /// Timed training steps (after warm-up); the medians are reported.
-    #[arg(long, default_value_t = 20, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 20, value_parser = crate::args::count::<usize>)]
     steps: usize,
     /// Threads (default: every core).
-    #[arg(long, value_parser = crate::args::count)]
+    #[arg(long, value_parser = crate::args::count::<usize>)]
     threads: Option<usize>,
     /// Skip the stock-candle side of the comparison (it is ~5x slower).
     #[arg(long)]
     no_stock: bool,
     /// Samples per batch of the per-network throughput runs.
-    #[arg(long, default_value_t = 32, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 32, value_parser = crate::args::count::<usize>)]
     batch: usize,
     /// Timed passes per network and thread count (after one warm-up); medians are reported.
-    #[arg(long, default_value_t = 5, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 5, value_parser = crate::args::count::<usize>)]
     iters: usize,
     /// Skip the per-network throughput runs (only the reference net).
     #[arg(long)]
@@ -76,16 +76,16 @@ pub struct EnvBenchArgs {
     #[arg(long)]
     json: bool,
     /// Frames rendered for `frames_per_sec_per_core`.
-    #[arg(long, default_value_t = 40_000, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 40_000, value_parser = crate::args::count::<usize>)]
     frames: usize,
     /// Environment steps (4 views each) for `steps_per_sec_per_core`.
-    #[arg(long, default_value_t = 5_000, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 5_000, value_parser = crate::args::count::<usize>)]
     steps: usize,
     /// Batches of 16 environments stepped through each transport.
-    #[arg(long, default_value_t = 400, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 400, value_parser = crate::args::count::<usize>)]
     batches: usize,
     /// Training houses the workload cycles through.
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 4, value_parser = crate::args::count::<u64>)]
     houses: u64,
 }
 
@@ -114,7 +114,7 @@ const BATCH: usize = 16;
 fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
     let camera = Camera::default();
     let mut worlds = Vec::new();
-    for i in 0..args.houses.max(1) {
+    for i in 0..args.houses {
         let house = generate_split(Split::Train, i).context("generating a benchmark house")?;
         worlds.push(Arc::new(World::new(house).context("preparing a benchmark house")?));
     }
@@ -173,7 +173,7 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
 
     // 3. transports: the same batches through gRPC on loopback and through iceoryx2
     let houses: Vec<HouseSource> =
-        (0..BATCH as u64).map(|i| HouseSource::Split { split: Split::Train, index: i % args.houses.max(1) }).collect();
+        (0..BATCH as u64).map(|i| HouseSource::Split { split: Split::Train, index: i % args.houses }).collect();
     let spec = ObsSpec { rgb: true, depth: true, semantic: true, ..ObsSpec::default() };
     let pool = Arc::new(EnvPool::new(PoolConfig::default()));
     let grpc_steps = bench_grpc(pool.clone(), &houses, &spec, args.batches)?;
@@ -289,7 +289,7 @@ fn bench_ipc(pool: Arc<EnvPool>, houses: &[HouseSource], spec: &ObsSpec, batches
 
 fn bench_models(args: ModelsBenchArgs) -> anyhow::Result<()> {
     use cogmap_models::bench::{NetKind, RefImpl, network_throughput, reference_step_with};
-    let threads = args.threads.unwrap_or_else(rayon::current_num_threads).max(1);
+    let threads = args.threads.unwrap_or_else(rayon::current_num_threads);
     let mut networks = serde_json::Map::new();
     if !args.no_networks {
         let mut counts = vec![1];
@@ -354,17 +354,17 @@ pub struct TransportBenchArgs {
     #[arg(long)]
     json: bool,
     /// Chunk payload sizes in bytes (1 MiB is always measured: the headline figures use it).
-    #[arg(long, value_delimiter = ',', default_value = "65536,1048576,4194304", value_parser = crate::args::count)]
+    #[arg(long, value_delimiter = ',', default_value = "65536,1048576,4194304", value_parser = crate::args::count::<usize>)]
     chunk_sizes: Vec<usize>,
     /// Seconds of back-to-back sends per transport and size (plus a short warm-up and the
     /// one-chunk-at-a-time round trips).
     #[arg(long, default_value_t = 3.0, value_parser = crate::args::positive_secs)]
     seconds: f64,
     /// Unacknowledged chunks an actor keeps in flight.
-    #[arg(long, default_value_t = 4, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 4, value_parser = crate::args::count::<usize>)]
     window: usize,
     /// One-chunk-at-a-time round trips per size for the latency figures.
-    #[arg(long, default_value_t = 200, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 200, value_parser = crate::args::count::<usize>)]
     rtt_samples: usize,
     /// Internal: run as the draining learner child ("ipc" or "grpc").
     #[arg(long, hide = true)]
@@ -389,7 +389,7 @@ fn transport_child(kind: &str, args: &TransportBenchArgs) -> anyhow::Result<()> 
         transport,
         &endpoint,
         args.window,
-        2 * args.window.max(1),
+        2 * args.window,
         |at| {
             println!("READY {at}");
             let _ = std::io::stdout().flush();
@@ -554,7 +554,7 @@ pub struct TrainBenchArgs {
     #[arg(long)]
     json: bool,
     /// Training seconds per transport.
-    #[arg(long, default_value_t = 60, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 60, value_parser = crate::args::count::<u64>)]
     seconds: u64,
     /// The preset trained.
     #[arg(long, default_value = "quick")]

@@ -26,22 +26,22 @@ pub struct EnvServerArgs {
     #[arg(long)]
     pub ipc: Option<String>,
     /// Most environments alive at once (more gives RESOURCE_EXHAUSTED).
-    #[arg(long, default_value_t = 256, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::args::count::<usize>)]
     pub max_envs: usize,
     /// Most environments in one create, step or reset batch.
-    #[arg(long, default_value_t = 256, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::args::count::<usize>)]
     pub max_batch: usize,
     /// Worker threads that step and render (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// Seconds an environment created by unary CreateEnvs may stay idle before it is freed.
-    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 300, value_parser = crate::args::count::<u64>)]
     pub lease_secs: u64,
     /// Largest request message accepted, in bytes (bigger ones are refused with a status).
-    #[arg(long, default_value_t = 4 << 20, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 4 << 20, value_parser = crate::args::count::<usize>)]
     pub max_request_bytes: usize,
     /// Most iceoryx2 clients connected at once (with --ipc; each actor is one client).
-    #[arg(long, default_value_t = 16, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 16, value_parser = crate::args::count::<usize>)]
     pub max_ipc_clients: usize,
     /// Also stop when standard input closes (how `cogmap train` stops its env-server).
     #[arg(long)]
@@ -155,10 +155,10 @@ pub struct EnvClientArgs {
     #[arg(long)]
     pub ipc: Option<String>,
     /// Batches to step (each steps every environment once).
-    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 100, value_parser = crate::args::count::<u64>)]
     pub steps: u64,
     /// Environments to create.
-    #[arg(long, default_value_t = 4, value_parser = crate::args::count)]
+    #[arg(long, default_value_t = 4, value_parser = crate::args::count::<usize>)]
     pub envs: usize,
     /// Seeds the episodes and the random actions.
     #[arg(long, default_value_t = 0)]

@@ -195,7 +195,7 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value = "ipc")]
     pub transport: Transport,
     /// Actor processes (default: the preset's).
-    #[arg(long, value_parser = crate::args::count)]
+    #[arg(long, value_parser = crate::args::count::<usize>)]
     pub actors: Option<usize>,
     /// Training seconds (default: the preset's).
     #[arg(long)]

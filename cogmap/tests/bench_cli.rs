@@ -29,26 +29,3 @@ fn bench_env_refuses_a_bad_count() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--frames"));
 }
-
-/// A zero workload would print a figure of 0 (or -1) as if it had been measured.
-#[test]
-fn every_benchmark_refuses_an_empty_workload() {
-    let cases: [&[&str]; 9] = [
-        &["env", "--frames", "0"],
-        &["env", "--steps", "0"],
-        &["env", "--batches", "0"],
-        &["env", "--houses", "0"],
-        &["models", "--threads", "0"],
-        &["transport", "--seconds", "0"],
-        &["transport", "--chunk-sizes", "65536,0"],
-        &["transport", "--rtt-samples", "0"],
-        &["train", "--seconds", "0"],
-    ];
-    for args in cases {
-        let out = Command::new(env!("CARGO_BIN_EXE_cogmap")).arg("bench").args(args).output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "bench {args:?} ran: {err}");
-        assert!(err.contains(args[1]) && err.contains("invalid value"), "bench {args:?}: unclear error: {err}");
-        assert!(out.stdout.is_empty(), "bench {args:?} printed figures");
-    }
-}

@@ -1,9 +1,10 @@
 //! The CPU renderer: RGB, depth and semantics of first-person views.
 //!
 //! Every surface in a cogmap house is a vertical extrusion (axis-aligned boxes) and the camera
-//! never pitches, so each image column is one 2-D ray through the floor plan. The ray walks the
-//! scene's bucket grid (DDA) and collects the boxes it crosses until the first floor-to-ceiling box
-//! (a wall), which hides everything behind it. Each collected box covers one contiguous run of
+//! never pitches, so each image column is one 2-D ray through the floor plan. The ray collects
+//! the boxes it crosses until the first floor-to-ceiling box (a wall), which hides everything
+//! behind it: for views along an axis (every view of an episode) box by box, eight columns at a
+//! time (`quarter`), for other views by walking the scene's bucket grid (DDA). Each collected box covers one contiguous run of
 //! rows in the column (its front face, then its top or bottom face), which is depth-tested against
 //! a per-column row buffer that starts as floor and ceiling. Shading then fills each run of rows
 //! from its winner: a face-dependent light, distance falloff and a procedural surface pattern.
@@ -20,6 +21,7 @@
 //! and only shades them again.
 
 mod lanes;
+mod quarter;
 mod shade;
 
 use std::cell::RefCell;
@@ -206,6 +208,8 @@ struct Scratch {
     pix: Vec<u32>,
     /// Entries from one column to the next: the height rounded up to whole vectors of rows.
     stride: usize,
+    /// The box-major trace's buffers.
+    quarter: quarter::QuarterScratch,
 }
 
 impl Scratch {
@@ -372,6 +376,8 @@ pub struct Renderer {
     ceiling_pix: Vec<u32>,
     /// The boxes bucketed for the column rays.
     grid: Grid,
+    /// The boxes' footprints for the box-major trace of views along an axis.
+    foot: quarter::Footprints,
     boxes: Vec<BoxInfo>,
     /// Per room: floor and wall paint.
     floor_paint: Vec<Paint>,
@@ -483,6 +489,7 @@ impl Renderer {
         let ceiling = Paint::of(&scene.ceiling);
         let ceiling_pix = plane_bright.iter().map(|&k| pixel(ceiling.rgb, k, CLASS_CEILING)).collect();
         let grid = Grid::new(&scene);
+        let foot = quarter::Footprints::new(&scene);
         let boxes = scene
             .boxes
             .iter()
@@ -512,6 +519,7 @@ impl Renderer {
             plane_key: padded(plane_key),
             ceiling_pix: padded(ceiling_pix),
             grid,
+            foot,
             boxes,
             floor_paint,
             wall_paint,
@@ -706,31 +714,38 @@ impl Renderer {
         }
     }
 
-    /// Walks the bucket grid along every column ray and records each box the ray crosses in front
-    /// of the first full-height box, sorted by entry depth (into `s.crossings`, `s.spans`).
+    /// Records each box every column ray crosses in front of the first full-height box, sorted
+    /// by entry depth (into `s.crossings`, `s.spans`): box by box for views along an axis (see
+    /// `quarter`), else by walking the bucket grid along each ray.
     #[inline(always)]
     fn trace(&self, pose: Pose, s: &mut Scratch) {
         match self.kernels {
+            Kernels::Scalar(l) => self.trace_base(l, pose, s),
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Sse2(l) => self.trace_base(l, pose, s),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the token proves that this CPU has AVX2
-            Kernels::Avx2(_) => unsafe { self.trace_avx2(pose, s) },
-            _ => self.trace_base(pose, s),
+            Kernels::Avx2(l) => unsafe { self.trace_avx2(l, pose, s) },
         }
     }
 
-    /// `trace_columns` for the x86-64 baseline (kept out of line: inlined into the kernels'
-    /// column loop, it makes the SSE2 code slower).
+    /// `trace` for the x86-64 baseline (kept out of line: inlined into the kernels' column loop,
+    /// it makes the SSE2 code slower).
     #[inline(never)]
-    fn trace_base(&self, pose: Pose, s: &mut Scratch) {
-        self.trace_columns(pose, s);
+    fn trace_base<L: Lanes>(&self, l: L, pose: Pose, s: &mut Scratch) {
+        if !self.trace_quarter(l, pose, s) {
+            self.trace_columns(pose, s);
+        }
     }
 
-    /// `trace_columns` compiled with AVX2 (three-operand forms: fewer register copies).
+    /// `trace` compiled with AVX2 (three-operand forms: fewer register copies).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     #[inline(never)]
-    fn trace_avx2(&self, pose: Pose, s: &mut Scratch) {
-        self.trace_columns(pose, s);
+    fn trace_avx2(&self, l: Avx2, pose: Pose, s: &mut Scratch) {
+        if !self.trace_quarter(l, pose, s) {
+            self.trace_columns(pose, s);
+        }
     }
 
     /// The walk of `trace`.

@@ -486,3 +486,92 @@ fn room_rectangles_hold_only_their_room_and_cover_most_of_it() {
         assert!(covered * 10 > rooms * 7, "seed {seed}: {covered} of {rooms} cells");
     }
 }
+
+#[test]
+fn the_box_major_trace_finds_the_grid_walks_crossings() {
+    use crate::episode::World;
+    use crate::procgen::{Split, generate_split};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    let cams = [
+        Camera::default(),
+        Camera { width: 40, height: 23, hfov_deg: 75.0, eye_height: 1.1 },
+        Camera { width: 130, height: 9, hfov_deg: 160.0, eye_height: 2.2 },
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let (mut views, mut crossings, mut ties_dropped) = (0, 0, 0);
+    for index in 0..3 {
+        let world = World::new(generate_split(Split::Val, index).unwrap()).unwrap();
+        let free: Vec<State> = world.nav().free_states().collect();
+        for cam in cams {
+            for simd in backends() {
+                let r = Renderer::new(world.scene().clone(), cam).with_simd(simd);
+                let mut s = Scratch::default();
+                s.fit(cam.width, cam.height, r.boxes.len());
+                for k in 0..60 {
+                    let mut pose = Pose::from(free[rng.random_range(0..free.len())]);
+                    match k % 4 {
+                        // off the grid, and from outside the house looking in
+                        1 => pose.x += rng.random_range(-0.5..0.5),
+                        2 => (pose.x, pose.yaw) = (-1.5, 0.0),
+                        3 => (pose.y, pose.yaw) = (world.scene().depth + 2.0, -std::f32::consts::FRAC_PI_2),
+                        _ => {}
+                    }
+                    let quarter = match r.kernels {
+                        Kernels::Scalar(l) => r.trace_quarter(l, pose, &mut s),
+                        #[cfg(target_arch = "x86_64")]
+                        Kernels::Sse2(l) => r.trace_quarter(l, pose, &mut s),
+                        // SAFETY: the token proves that this CPU has AVX2
+                        #[cfg(target_arch = "x86_64")]
+                        Kernels::Avx2(l) => unsafe { quarter_avx2(&r, l, pose, &mut s) },
+                    };
+                    assert!(quarter, "{pose:?} looks along an axis");
+                    let (dirs, spans, xs) = (s.dirs.clone(), s.spans.clone(), s.crossings.clone());
+                    r.trace_columns(pose, &mut s);
+                    assert_eq!(dirs, s.dirs, "{pose:?}");
+                    for c in 0..cam.width {
+                        let key = |q: &Crossing| (q.index, q.face, q.t_in.to_bits(), q.t_out.to_bits());
+                        let ours: Vec<_> = xs[spans[c].0 as usize..spans[c].1 as usize].iter().map(key).collect();
+                        let walk: Vec<_> =
+                            s.crossings[s.spans[c].0 as usize..s.spans[c].1 as usize].iter().map(key).collect();
+                        // the same crossings in front of the nearest wall; at its depth, the walk
+                        // keeps the boxes it happened to visit before the wall, this trace all
+                        let wall = |v: &[(u32, u32, u32, u32)]| v.last().map(|x| f32::from_bits(x.2));
+                        assert_eq!(wall(&ours), wall(&walk), "{pose:?} {simd:?} column {c}");
+                        let front = |v: &[(u32, u32, u32, u32)]| {
+                            v.iter().filter(|x| Some(f32::from_bits(x.2)) < wall(v)).copied().collect::<Vec<_>>()
+                        };
+                        assert_eq!(front(&ours), front(&walk), "{pose:?} {simd:?} column {c}");
+                        let ties = walk.iter().filter(|x| !front(&walk).contains(x));
+                        assert!(ties.clone().all(|x| ours.contains(x)), "{pose:?} {simd:?} column {c}");
+                        ties_dropped += ours.len() - walk.len();
+                    }
+                    views += 1;
+                    crossings += s.crossings.len();
+                }
+            }
+        }
+    }
+    assert!(crossings > views * 20, "{crossings} crossings in {views} views");
+    eprintln!("{views} views, {crossings} crossings; the walk dropped {ties_dropped} boxes at their wall's depth");
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn quarter_avx2(r: &Renderer, l: lanes::Avx2, pose: Pose, s: &mut Scratch) -> bool {
+    r.trace_quarter(l, pose, s)
+}
+
+#[test]
+fn views_off_the_axes_and_odd_widths_take_the_grid_walk() {
+    let r = renderer(&one_room());
+    let odd = Renderer::new(r.scene().clone(), Camera { width: 63, ..Camera::default() });
+    let mut s = Scratch::default();
+    s.fit(64, 64, r.boxes.len());
+    let along = Pose { x: 1.0, y: 2.0, yaw: std::f32::consts::PI };
+    assert!(r.trace_quarter(Scalar, along, &mut s));
+    assert!(!r.trace_quarter(Scalar, Pose { yaw: 0.3, ..along }, &mut s));
+    // the middle column of an odd width looks straight ahead: its ray has no lateral component
+    s.fit(63, 64, r.boxes.len());
+    assert!(!odd.trace_quarter(Scalar, along, &mut s));
+}

@@ -1,0 +1,280 @@
+//! The trace of views that look along a floor-plan axis (the agent turns in quarter turns, so
+//! every view an episode renders is one), box by box instead of ray by ray.
+//!
+//! Along an axis, every column ray advances one metre of depth per metre of `t`, so a box's near
+//! and far depth are the same for all columns and only its sides depend on the column. Each box in
+//! front of the camera is projected to the columns it can cover (from its corners' slopes, with a
+//! column of margin), and the slab test of `slab` then runs across those columns a vector at a
+//! time: first for the floor-to-ceiling boxes, whose nearest entry per column is the wall that
+//! hides everything behind it, then for every box, keeping the crossings in front of that wall.
+//! No grid walk, no per-box stamps, and the tests branch once per vector of columns, where the
+//! walk branched per cell and per box.
+//!
+//! The crossings are those the grid walk finds: every box whose slab the ray crosses beyond
+//! `NEAR` with an entry no deeper than the nearest full-height entry beyond `NEAR`, sorted by
+//! entry depth and then box index, with the same depths bit for bit (the same operations in the
+//! same order). Only boxes entered at exactly the wall's depth differ: the walk keeps those it
+//! happened to visit before the wall, this trace keeps them all, and the depth test lets the
+//! lowest index win as before. A frame whose crossings would not fit `CAP` per column, or whose
+//! rays have no lateral component (the middle column of an odd width), takes the walk.
+
+use super::lanes::Lanes;
+use super::{Crossing, FACE_X, FACE_Y, NEAR, Pose, Renderer, Scratch};
+use crate::scene::Scene;
+
+/// Crossings a column can hold in the box-major trace.
+const CAP: usize = 24;
+
+/// Boxes batched per culling step (the widest lanes).
+const BATCH: usize = 8;
+
+/// The boxes' footprints as arrays (padded to whole batches with boxes no view sees), for the
+/// box-major trace.
+#[derive(Clone, Debug, Default)]
+pub(super) struct Footprints {
+    /// Min x, min y, max x, max y of every box (`[axis][box]` with axis 0 = min x ... 3 = max y).
+    fp: [Vec<f32>; 4],
+    /// Whether each box reaches from floor to ceiling.
+    full: Vec<bool>,
+    /// Boxes (without the padding).
+    n: usize,
+}
+
+impl Footprints {
+    pub(super) fn new(scene: &Scene) -> Footprints {
+        let n = scene.boxes.len();
+        let padded = n.div_ceil(BATCH) * BATCH;
+        let mut fp: [Vec<f32>; 4] = std::array::from_fn(|_| Vec::with_capacity(padded));
+        for b in &scene.boxes {
+            for (k, v) in [b.min[0], b.min[1], b.max[0], b.max[1]].into_iter().enumerate() {
+                fp[k].push(v);
+            }
+        }
+        // padding: NaN footprints fail every comparison, so the culling drops them
+        for v in &mut fp {
+            v.resize(padded, f32::NAN);
+        }
+        let full = scene.boxes.iter().map(|b| b.full_height(scene.wall_height)).collect();
+        Footprints { fp, full, n }
+    }
+}
+
+/// Per-frame buffers of the box-major trace.
+#[derive(Default)]
+pub(super) struct QuarterScratch {
+    /// Per column (padded to whole vectors with 0, whose slabs no ray crosses): the inverse of
+    /// the ray's component across the view axis.
+    inv: Vec<f32>,
+    /// Per column: the entry depth of the nearest full-height box beyond `NEAR`.
+    wall: Vec<f32>,
+    /// Per box (padded): the first and last column it can cover.
+    lo: Vec<u32>,
+    hi: Vec<u32>,
+    /// The boxes in view: index, first and last column.
+    seen: Vec<(u32, u32, u32)>,
+    /// `CAP` crossings per column, and how many each holds.
+    lists: Vec<Crossing>,
+    count: Vec<u32>,
+}
+
+/// What the slab tests of one frame share.
+struct Frame<L: Lanes> {
+    /// The depth axis (0 for x, 1 for y).
+    a: usize,
+    /// The camera position.
+    p: [f32; 2],
+    /// The inverse of the rays' component along the depth axis (the same in every column).
+    inv_a: f32,
+    near: L::F,
+}
+
+impl<L: Lanes> Frame<L> {
+    /// The slab test of `slab` for box `i` across the columns of vector `v` (`inv`: the rays'
+    /// inverse lateral components): entry, exit, whether the ray crosses it beyond `NEAR`, and
+    /// whether it enters through a face across the depth axis.
+    #[inline(always)]
+    fn test(&self, l: L, foot: &Footprints, i: usize, v: usize, inv: &[f32]) -> (L::F, L::F, L::I, L::I) {
+        let (a, b, p) = (self.a, 1 - self.a, self.p);
+        // the depth axis's slab is the same for every column
+        let ta0 = l.splat((foot.fp[a][i] - p[a]) * self.inv_a);
+        let ta1 = l.splat((foot.fp[a + 2][i] - p[a]) * self.inv_a);
+        let iv = l.load(&inv[v * L::N..(v + 1) * L::N]);
+        let tb0 = l.mul(l.splat(foot.fp[b][i] - p[b]), iv);
+        let tb1 = l.mul(l.splat(foot.fp[b + 2][i] - p[b]), iv);
+        let (tx0, tx1, ty0, ty1) = if a == 0 { (ta0, ta1, tb0, tb1) } else { (tb0, tb1, ta0, ta1) };
+        // `slab`, a column per lane: `min_ps(x, y)` is `select(x < y, x, y)`
+        let (mx, my) = (l.lt(tx0, tx1), l.lt(ty0, ty1));
+        let (txn, txf) = (l.select(mx, tx0, tx1), l.select(mx, tx1, tx0));
+        let (tyn, tyf) = (l.select(my, ty0, ty1), l.select(my, ty1, ty0));
+        let x_face = l.lt(tyn, txn);
+        let t_in = l.select(x_face, txn, tyn);
+        let t_near = l.select(l.lt(self.near, t_in), t_in, self.near);
+        let t_out = l.select(l.lt(tyf, txf), tyf, txf);
+        (t_in, t_out, l.lt(t_near, t_out), x_face)
+    }
+}
+
+impl Renderer {
+    /// The box-major trace (see the module doc) into `s.crossings`, `s.spans` and `s.dirs`, if
+    /// `pose` looks along an axis; false (with nothing meaningful written) if the frame needs the
+    /// grid walk.
+    #[inline(always)]
+    pub(super) fn trace_quarter<L: Lanes>(&self, l: L, pose: Pose, s: &mut Scratch) -> bool {
+        let (fwd, right) = pose.axes();
+        // the depth axis `a` (the ray's component there is `fwd[a]` in every column) and the
+        // lateral axis `b`
+        let a = match (fwd[0], fwd[1]) {
+            (x, y) if (x == 1.0 || x == -1.0) && y == 0.0 && right[0] == 0.0 => 0,
+            (x, y) if (y == 1.0 || y == -1.0) && x == 0.0 && right[1] == 0.0 => 1,
+            _ => return false,
+        };
+        let b = 1 - a;
+        let w = self.camera.width;
+        let nv = w.div_ceil(L::N);
+        let Scratch { crossings, dirs, spans, quarter: q, .. } = s;
+        crossings.clear();
+        dirs.clear();
+        spans.clear();
+        q.inv.clear();
+        for &cx in &self.col_x[..w] {
+            // exactly the walk's ray
+            let dir = [fwd[0] + cx * right[0], fwd[1] + cx * right[1]];
+            if dir[a] != fwd[a] {
+                return false;
+            }
+            let inv = 1.0 / dir[b];
+            if !inv.is_finite() {
+                return false;
+            }
+            dirs.push(dir);
+            q.inv.push(inv);
+        }
+        q.inv.resize(nv * L::N, 0.0);
+        q.wall.clear();
+        q.wall.resize(nv * L::N, super::FAR);
+        q.count.clear();
+        q.count.resize(w, 0);
+        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0 });
+
+        let foot = &self.foot;
+        let p = [pose.x, pose.y];
+        let inv_a = 1.0 / fwd[a];
+        self.cull(l, p, a, fwd[a], right[b], q);
+
+        let frame = Frame { a, p, inv_a, near: l.splat(NEAR) };
+        // the nearest full-height entry beyond NEAR per column
+        for &(i, c0, c1) in &q.seen {
+            let i = i as usize;
+            if !foot.full[i] {
+                continue;
+            }
+            for v in c0 as usize / L::N..=c1 as usize / L::N {
+                let (t_in, _, hit, _) = frame.test(l, foot, i, v, &q.inv);
+                let wall = &mut q.wall[v * L::N..(v + 1) * L::N];
+                let old = l.load(wall);
+                let m = l.and(l.and(hit, l.lt(frame.near, t_in)), l.lt(t_in, old));
+                l.store(wall, l.select(m, t_in, old));
+            }
+        }
+        // every crossing in front of it
+        let mut overflow = false;
+        for &(i, c0, c1) in &q.seen {
+            let iu = i as usize;
+            for v in c0 as usize / L::N..=c1 as usize / L::N {
+                let (t_in, t_out, hit, x_face) = frame.test(l, foot, iu, v, &q.inv);
+                let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
+                // in front of the wall: `t_in <= wall`
+                let mut bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
+                if bits == 0 {
+                    continue;
+                }
+                let (mut ti, mut to) = ([0.0f32; 8], [0.0f32; 8]);
+                l.store(&mut ti[..L::N], t_in);
+                l.store(&mut to[..L::N], t_out);
+                let xf = l.mask_bits(x_face);
+                while bits != 0 {
+                    let lane = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    let c = v * L::N + lane;
+                    let (Some(n), true) = (q.count.get_mut(c), c < w) else { continue };
+                    if *n as usize >= CAP {
+                        overflow = true;
+                        continue;
+                    }
+                    let face = if xf >> lane & 1 != 0 { FACE_X } else { FACE_Y };
+                    q.lists[c * CAP + *n as usize] = Crossing { index: i, t_in: ti[lane], t_out: to[lane], face };
+                    *n += 1;
+                }
+            }
+        }
+        if overflow {
+            return false;
+        }
+        for (c, &n) in q.count.iter().enumerate() {
+            let xs = &mut q.lists[c * CAP..c * CAP + n as usize];
+            // appended in box order: a stable sort by entry depth orders by (depth, index)
+            for i in 1..xs.len() {
+                let x = xs[i];
+                let mut j = i;
+                while j > 0 && xs[j - 1].t_in > x.t_in {
+                    xs[j] = xs[j - 1];
+                    j -= 1;
+                }
+                xs[j] = x;
+            }
+            let start = crossings.len() as u32;
+            crossings.extend_from_slice(xs);
+            spans.push((start, crossings.len() as u32));
+        }
+        true
+    }
+
+    /// The boxes in front of the camera and the columns each can cover, into `q.seen`: in
+    /// camera space a box spans depths `[za, zb]` and lateral offsets `[sa, sb]`, and a column of
+    /// slope `k` (lateral offset per metre of depth) can only cross it if `k` lies between the
+    /// smallest and largest `s / z` of its corners (depths clamped to 1 mm: the crossings that
+    /// count lie beyond `NEAR`).
+    #[inline(always)]
+    fn cull<L: Lanes>(&self, l: L, p: [f32; 2], a: usize, fa: f32, rb: f32, q: &mut QuarterScratch) {
+        let b = 1 - a;
+        let foot = &self.foot;
+        let padded = foot.full.len().div_ceil(BATCH) * BATCH;
+        q.lo.resize(padded, 0);
+        q.hi.resize(padded, 0);
+        q.seen.clear();
+        let w = self.camera.width as f32;
+        let (pa, pb, fa, rb) = (l.splat(p[a]), l.splat(p[b]), l.splat(fa), l.splat(rb));
+        let (f, mid) = (l.splat(self.focal), l.splat(w / 2.0 - 0.5));
+        let (one, zmin, near) = (l.splat(1.0), l.splat(1.0e-3), l.splat(NEAR));
+        let (first, last) = (l.splat(0.0), l.splat(w - 1.0));
+        let min = |x, y| l.select(l.lt(x, y), x, y);
+        let max = |x, y| l.select(l.lt(x, y), y, x);
+        let mut i = 0;
+        while i + L::N <= padded {
+            let load = |k: usize| l.load(&foot.fp[k][i..i + L::N]);
+            let (z0, z1) = (l.mul(l.sub(load(a), pa), fa), l.mul(l.sub(load(a + 2), pa), fa));
+            let (s0, s1) = (l.mul(l.sub(load(b), pb), rb), l.mul(l.sub(load(b + 2), pb), rb));
+            let (za, zb) = (min(z0, z1), max(z0, z1));
+            let (sa, sb) = (min(s0, s1), max(s0, s1));
+            let (izl, izb) = (l.div(one, max(za, zmin)), l.div(one, zb));
+            let kmin = min(l.mul(sa, izl), l.mul(sa, izb));
+            let kmax = max(l.mul(sb, izl), l.mul(sb, izb));
+            // a column of margin on each side covers the rounding of these slopes
+            let c0 = l.sub(l.add(l.mul(kmin, f), mid), one);
+            let c1 = l.add(l.add(l.mul(kmax, f), mid), one);
+            // in front, and overlapping the image (false for NaN: the padding)
+            let inside = l.and(l.and(l.lt(near, zb), l.lt(c0, l.add(last, one))), l.lt(first, l.add(c1, one)));
+            let mut bits = l.mask_bits(inside);
+            l.store_i(&mut q.lo[i..i + L::N], l.trunc(max(c0, first)));
+            l.store_i(&mut q.hi[i..i + L::N], l.trunc(min(c1, last)));
+            while bits != 0 {
+                let k = i + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                if k < foot.n {
+                    q.seen.push((k as u32, q.lo[k], q.hi[k]));
+                }
+            }
+            i += L::N;
+        }
+    }
+}

@@ -88,6 +88,8 @@ pub(crate) trait Lanes: Copy {
     fn bits(self, a: Self::F) -> Self::I;
     /// Truncation towards zero, for values that fit an `i32`.
     fn trunc(self, a: Self::F) -> Self::I;
+    /// The signed integers as floats.
+    fn float(self, a: Self::I) -> Self::F;
     fn and(self, a: Self::I, b: Self::I) -> Self::I;
     fn or(self, a: Self::I, b: Self::I) -> Self::I;
     fn add_i(self, a: Self::I, b: Self::I) -> Self::I;
@@ -206,6 +208,10 @@ impl Lanes for Scalar {
     #[inline(always)]
     fn trunc(self, a: [f32; 4]) -> [u32; 4] {
         map!(a, |x| x as i32 as u32)
+    }
+    #[inline(always)]
+    fn float(self, a: [u32; 4]) -> [f32; 4] {
+        map!(a, |x| x as i32 as f32)
     }
     #[inline(always)]
     fn and(self, a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
@@ -377,6 +383,10 @@ mod x86 {
             unsafe { _mm_cvttps_epi32(a) }
         }
         #[inline(always)]
+        fn float(self, a: __m128i) -> __m128 {
+            unsafe { _mm_cvtepi32_ps(a) }
+        }
+        #[inline(always)]
         fn and(self, a: __m128i, b: __m128i) -> __m128i {
             unsafe { _mm_and_si128(a, b) }
         }
@@ -544,6 +554,10 @@ mod x86 {
         #[inline(always)]
         fn trunc(self, a: __m256) -> __m256i {
             unsafe { _mm256_cvttps_epi32(a) }
+        }
+        #[inline(always)]
+        fn float(self, a: __m256i) -> __m256 {
+            unsafe { _mm256_cvtepi32_ps(a) }
         }
         #[inline(always)]
         fn and(self, a: __m256i, b: __m256i) -> __m256i {

@@ -182,6 +182,9 @@ struct Crossing {
     t_in: f32,
     t_out: f32,
     face: u32,
+    /// The rows of its top or bottom face (`rows[0]..rows[1]`) and of its front face
+    /// (`rows[2]..rows[3]`), empty where it shows no such face (see `Renderer::crossing_rows`).
+    rows: [u16; 4],
 }
 
 #[derive(Default)]
@@ -852,6 +855,9 @@ impl Renderer {
             }
             let n = xs.partition_point(|x| x.t_in <= t_wall);
             crossings.truncate(start + n);
+            for x in &mut crossings[start..] {
+                x.rows = self.crossing_rows(x);
+            }
             spans.push((start as u32, crossings.len() as u32));
         }
     }
@@ -884,7 +890,7 @@ impl Renderer {
             if t_in > NEAR && it.full {
                 *t_wall = t_wall.min(t_in);
             }
-            crossings.push(Crossing { index: it.index, t_in, t_out, face });
+            crossings.push(Crossing { index: it.index, t_in, t_out, face, rows: [0; 4] });
         }
     }
 
@@ -892,9 +898,6 @@ impl Renderer {
     /// hold one column's rows, and `PAD` more).
     #[inline(always)]
     fn fill_rows<L: Lanes>(&self, l: L, h: usize, crossings: &[Crossing], depth: &mut [f32], keys: &mut [u32]) {
-        let eye = self.camera.eye_height;
-        let f = self.focal;
-        let half = h as f32 / 2.0 - 0.5;
         let n = h.div_ceil(L::N) * L::N;
         for (d, p) in depth[..n].chunks_exact_mut(L::N).zip(self.plane_depth[..n].chunks_exact(L::N)) {
             l.store(d, l.load(p));
@@ -902,38 +905,57 @@ impl Renderer {
         for (k, p) in keys[..n].chunks_exact_mut(L::N).zip(self.plane_key[..n].chunks_exact(L::N)) {
             l.store_i(k, l.load_i(p));
         }
-        let last = h as i32 - 1;
+        let eye = self.camera.eye_height;
         for x in crossings {
-            let b = &self.boxes[x.index as usize];
-            let (z0, z1) = (b.z0, b.z1);
-            let t_near = x.t_in.max(NEAR);
             let base = x.index << 2;
-            // the top face seen from above, or the bottom face from below, between entry and exit,
-            // and the front face: rows whose ray is inside [z0, z1] at the entry depth; the four
-            // row bounds at once
-            let (dz, face, near_far) = if eye > z1 {
-                (eye - z1, FACE_TOP, [x.t_out, t_near])
-            } else if eye < z0 {
-                (eye - z0, FACE_BOTTOM, [t_near, x.t_out])
-            } else {
-                (0.0, 0, [1.0, 1.0])
-            };
-            let [lo, hi, front_lo, front_hi] =
-                row_bounds([dz, dz, eye - z1, eye - z0], [near_far[0], near_far[1], x.t_in, x.t_in], f, half);
-            let (r0, r1) = (lo.max(0), hi.min(last));
-            if face != 0 && r0 <= r1 {
-                let (r0, r1) = (r0 as usize, r1 as usize + 1);
-                plane_test(l, depth, keys, &self.inv_row_y, r0, r1, dz, base | face);
+            let [p0, p1, f0, f1] = x.rows.map(usize::from);
+            if p0 < p1 {
+                let (dz, face) = match self.boxes.get(x.index as usize) {
+                    Some(b) if eye > b.z1 => (eye - b.z1, FACE_TOP),
+                    Some(b) => (eye - b.z0, FACE_BOTTOM),
+                    None => continue,
+                };
+                plane_test(l, depth, keys, &self.inv_row_y, p0, p1, dz, base | face);
             }
-            if x.t_in > NEAR {
-                let r0 = front_lo.max(0) as usize;
-                let r1 = (front_hi.min(last) + 1).max(0) as usize;
-                if r0 < r1 {
-                    depth_test(l, depth, keys, r0, r1, x.t_in, base | x.face);
-                }
+            if f0 < f1 {
+                depth_test(l, depth, keys, f0, f1, x.t_in, base | x.face);
             }
         }
     }
+
+    /// The rows of a crossing's faces (`Crossing::rows`): the top face seen from above, or the
+    /// bottom face from below, between entry and exit, and the front face: rows whose ray is
+    /// inside the box's heights at the entry depth.
+    #[inline(always)]
+    fn crossing_rows(&self, x: &Crossing) -> [u16; 4] {
+        let Some(b) = self.boxes.get(x.index as usize) else { return [0; 4] };
+        let h = self.camera.height;
+        let eye = self.camera.eye_height;
+        let half = h as f32 / 2.0 - 0.5;
+        let t_near = x.t_in.max(NEAR);
+        let (dz, near_far) = if eye > b.z1 {
+            (eye - b.z1, [x.t_out, t_near])
+        } else if eye < b.z0 {
+            (eye - b.z0, [t_near, x.t_out])
+        } else {
+            (0.0, [1.0, 1.0])
+        };
+        let plane = eye > b.z1 || eye < b.z0;
+        let bounds =
+            row_bounds([dz, dz, eye - b.z1, eye - b.z0], [near_far[0], near_far[1], x.t_in, x.t_in], self.focal, half);
+        clamp_rows(bounds, plane, x.t_in > NEAR, h)
+    }
+}
+
+/// `Crossing::rows` from the unclamped row bounds of `row_bounds` (first and last row of the
+/// top or bottom face, then of the front face): clamped to the image, and empty for a face the
+/// crossing does not show.
+#[inline(always)]
+fn clamp_rows([lo, hi, front_lo, front_hi]: [i32; 4], plane: bool, front: bool, h: usize) -> [u16; 4] {
+    let last = h as i32 - 1;
+    let (p0, p1) = if plane && lo.max(0) <= hi.min(last) { (lo.max(0), hi.min(last) + 1) } else { (0, 0) };
+    let (f0, f1) = if front { (front_lo.max(0), (front_hi.min(last) + 1).max(0)) } else { (0, 0) };
+    [p0, p1, f0, f1].map(|r| r.clamp(0, i32::from(u16::MAX)) as u16)
 }
 
 /// Whether two columns cross the same boxes at the same depths (bit for bit).

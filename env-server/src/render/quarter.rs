@@ -77,6 +77,18 @@ pub(super) struct QuarterScratch {
     count: Vec<u32>,
 }
 
+/// A box's slab test across a vector of columns.
+struct Hit<L: Lanes> {
+    t_in: L::F,
+    t_out: L::F,
+    /// `NEAR.max(t_in)`.
+    t_near: L::F,
+    /// Where the ray crosses the box beyond `NEAR`.
+    hit: L::I,
+    /// Where it enters through a face across the depth axis.
+    x_face: L::I,
+}
+
 /// What the slab tests of one frame share.
 struct Frame<L: Lanes> {
     /// The depth axis (0 for x, 1 for y).
@@ -86,14 +98,19 @@ struct Frame<L: Lanes> {
     /// The inverse of the rays' component along the depth axis (the same in every column).
     inv_a: f32,
     near: L::F,
+    /// Eye height, focal length and the image's middle row (as `row_bounds` takes them).
+    eye: f32,
+    focal: f32,
+    half: f32,
+    /// The last row.
+    last: u32,
 }
 
 impl<L: Lanes> Frame<L> {
     /// The slab test of `slab` for box `i` across the columns of vector `v` (`inv`: the rays'
-    /// inverse lateral components): entry, exit, whether the ray crosses it beyond `NEAR`, and
-    /// whether it enters through a face across the depth axis.
+    /// inverse lateral components).
     #[inline(always)]
-    fn test(&self, l: L, foot: &Footprints, i: usize, v: usize, inv: &[f32]) -> (L::F, L::F, L::I, L::I) {
+    fn test(&self, l: L, foot: &Footprints, i: usize, v: usize, inv: &[f32]) -> Hit<L> {
         let (a, b, p) = (self.a, 1 - self.a, self.p);
         // the depth axis's slab is the same for every column
         let ta0 = l.splat((foot.fp[a][i] - p[a]) * self.inv_a);
@@ -110,7 +127,58 @@ impl<L: Lanes> Frame<L> {
         let t_in = l.select(x_face, txn, tyn);
         let t_near = l.select(l.lt(self.near, t_in), t_in, self.near);
         let t_out = l.select(l.lt(tyf, txf), tyf, txf);
-        (t_in, t_out, l.lt(t_near, t_out), x_face)
+        Hit { t_in, t_out, t_near, hit: l.lt(t_near, t_out), x_face }
+    }
+
+    /// `row_bounds` of a box with heights `z0..z1` across a vector of columns: the first and
+    /// last row of its top (or bottom) face and of its front face, unclamped.
+    #[inline(always)]
+    fn rows(&self, l: L, z: [f32; 2], t_in: L::F, t_out: L::F, t_near: L::F) -> [L::I; 4] {
+        let eye = self.eye;
+        let one = l.splat(1.0);
+        let (dz, near_far) = if eye > z[1] {
+            (eye - z[1], [t_out, t_near])
+        } else if eye < z[0] {
+            (eye - z[0], [t_near, t_out])
+        } else {
+            (0.0, [one, one])
+        };
+        let (f, half) = (l.splat(self.focal), l.splat(self.half));
+        let v = |num: f32, den: L::F| l.add(l.mul(l.div(l.splat(num), den), f), half);
+        [
+            self.ceil(l, v(dz, near_far[0])),
+            self.floor(l, v(dz, near_far[1])),
+            self.ceil(l, v(eye - z[1], t_in)),
+            self.floor(l, v(eye - z[0], t_in)),
+        ]
+    }
+
+    /// `clamp_rows` per lane (`front`: where the entry lies beyond `NEAR`).
+    #[inline(always)]
+    fn clamp(&self, l: L, [lo, hi, front_lo, front_hi]: [L::I; 4], plane: bool, front: L::I) -> [L::I; 4] {
+        let max = |a, b| l.select_i(l.gt_i(a, b), a, b);
+        let min = |a, b| l.select_i(l.gt_i(a, b), b, a);
+        let (zero, one, last) = (l.splat_i(0), l.splat_i(1), l.splat_i(self.last));
+        let (p0, p_last) = (max(lo, zero), min(hi, last));
+        let shown = l.and(l.splat_i(if plane { u32::MAX } else { 0 }), l.gt_i(l.add_i(p_last, one), p0));
+        let f1 = max(l.add_i(min(front_hi, last), one), zero);
+        // (the front rows start at most at `u16::MAX`: beyond the image they are empty anyway)
+        let f0 = min(max(front_lo, zero), l.splat_i(u32::from(u16::MAX)));
+        [l.and(shown, p0), l.and(shown, l.add_i(p_last, one)), l.and(front, f0), l.and(front, f1)]
+    }
+
+    /// `ifloor` per lane.
+    #[inline(always)]
+    fn floor(&self, l: L, v: L::F) -> L::I {
+        let i = l.trunc(v);
+        // one less where truncation went up
+        l.add_i(i, l.lt(v, l.float(i)))
+    }
+
+    /// `-ifloor(-v)` per lane, as `row_bounds` computes it.
+    #[inline(always)]
+    fn ceil(&self, l: L, v: L::F) -> L::I {
+        l.mul_i(self.floor(l, l.mul(v, l.splat(-1.0))), l.splat_i(u32::MAX))
     }
 }
 
@@ -154,14 +222,16 @@ impl Renderer {
         q.wall.resize(nv * L::N, super::FAR);
         q.count.clear();
         q.count.resize(w, 0);
-        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0 });
+        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 4] });
 
         let foot = &self.foot;
         let p = [pose.x, pose.y];
         let inv_a = 1.0 / fwd[a];
         self.cull(l, p, a, fwd[a], right[b], q);
 
-        let frame = Frame { a, p, inv_a, near: l.splat(NEAR) };
+        let h = self.camera.height;
+        let (eye, focal, half) = (self.camera.eye_height, self.focal, h as f32 / 2.0 - 0.5);
+        let frame = Frame { a, p, inv_a, near: l.splat(NEAR), eye, focal, half, last: h as u32 - 1 };
         // the nearest full-height entry beyond NEAR per column
         for &(i, c0, c1) in &q.seen {
             let i = i as usize;
@@ -169,7 +239,7 @@ impl Renderer {
                 continue;
             }
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let (t_in, _, hit, _) = frame.test(l, foot, i, v, &q.inv);
+                let Hit { t_in, hit, .. } = frame.test(l, foot, i, v, &q.inv);
                 let wall = &mut q.wall[v * L::N..(v + 1) * L::N];
                 let old = l.load(wall);
                 let m = l.and(l.and(hit, l.lt(frame.near, t_in)), l.lt(t_in, old));
@@ -181,7 +251,7 @@ impl Renderer {
         for &(i, c0, c1) in &q.seen {
             let iu = i as usize;
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let (t_in, t_out, hit, x_face) = frame.test(l, foot, iu, v, &q.inv);
+                let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, foot, iu, v, &q.inv);
                 let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
                 // in front of the wall: `t_in <= wall`
                 let mut bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
@@ -192,6 +262,13 @@ impl Renderer {
                 l.store(&mut ti[..L::N], t_in);
                 l.store(&mut to[..L::N], t_out);
                 let xf = l.mask_bits(x_face);
+                let Some(bx) = self.boxes.get(iu) else { continue };
+                let plane = eye > bx.z1 || eye < bx.z0;
+                let bounds = frame.rows(l, [bx.z0, bx.z1], t_in, t_out, t_near);
+                let mut rows = [[0u32; 8]; 4];
+                for (r, v) in rows.iter_mut().zip(frame.clamp(l, bounds, plane, l.lt(frame.near, t_in))) {
+                    l.store_i(&mut r[..L::N], v);
+                }
                 while bits != 0 {
                     let lane = bits.trailing_zeros() as usize;
                     bits &= bits - 1;
@@ -202,7 +279,8 @@ impl Renderer {
                         continue;
                     }
                     let face = if xf >> lane & 1 != 0 { FACE_X } else { FACE_Y };
-                    q.lists[c * CAP + *n as usize] = Crossing { index: i, t_in: ti[lane], t_out: to[lane], face };
+                    let rows = [0, 1, 2, 3].map(|k| rows[k][lane] as u16);
+                    q.lists[c * CAP + *n as usize] = Crossing { index: i, t_in: ti[lane], t_out: to[lane], face, rows };
                     *n += 1;
                 }
             }

@@ -182,9 +182,9 @@ struct Crossing {
     t_in: f32,
     t_out: f32,
     face: u32,
-    /// The rows of its top or bottom face (`rows[0]..rows[1]`) and of its front face
-    /// (`rows[2]..rows[3]`), empty where it shows no such face (see `Renderer::crossing_rows`).
-    rows: [u16; 4],
+    /// The rows of its top or bottom face and of its front face, each as `first | end << 16`
+    /// (rows `first..end`, empty where it shows no such face; see `Renderer::crossing_rows`).
+    rows: [u32; 2],
 }
 
 #[derive(Default)]
@@ -379,8 +379,9 @@ pub struct Renderer {
     ceiling_pix: Vec<u32>,
     /// The boxes bucketed for the column rays.
     grid: Grid,
-    /// The boxes' footprints for the box-major trace of views along an axis.
+    /// The boxes' footprints and the column rays for the box-major trace of views along an axis.
     foot: quarter::Footprints,
+    axis_views: Vec<quarter::AxisView>,
     boxes: Vec<BoxInfo>,
     /// Per room: floor and wall paint.
     floor_paint: Vec<Paint>,
@@ -509,9 +510,11 @@ impl Renderer {
         let room_rects = room_rects(&scene);
         let mut room_grid = scene.room_grid.clone();
         room_grid.extend([crate::scene::NO_ROOM; PAD]);
+        let axis_views = quarter::axis_views(&col_x);
         Renderer {
             scene,
             camera,
+            axis_views,
             focal,
             kernels: Kernels::new(Simd::detect()),
             col_x: padded(col_x),
@@ -681,6 +684,7 @@ impl Renderer {
     fn columns<L: Lanes, const RGB: bool, const H: usize>(&self, l: L, pose: Pose, s: &mut Scratch) {
         let (w, h) = (self.camera.width, if H == 0 { self.camera.height } else { H });
         let tex = shade::textures();
+        let hint = self.room_hint(pose);
         self.trace(pose, s);
         for c in 0..w {
             let Scratch { crossings, dirs, spans, key, ends, rooms, depth, pix, stride, .. } = s;
@@ -697,13 +701,19 @@ impl Renderer {
             let (key, rooms, ends) = (&mut key[..*stride + PAD], &mut rooms[..h + PAD], &mut ends[..h.div_ceil(64)]);
             if same {
                 let n = h.div_ceil(L::N) * L::N;
-                depth.copy_within(o - *stride..o - *stride + n, o);
+                // vector copies: a fixed count the compiler unrolls, where `copy_within` calls
+                // into libc
+                let (before, here) = depth.split_at_mut(o);
+                let prev = &before[o - *stride..o - *stride + n];
+                for (d, p) in here[..n].chunks_exact_mut(L::N).zip(prev.chunks_exact(L::N)) {
+                    l.store(d, l.load(p));
+                }
             } else {
                 self.fill_rows(l, h, crossings, &mut depth[o..o + h + PAD], key);
                 shade::run_ends(l, key, h, ends);
             }
             let (depth, pix) = (&depth[o..o + h + PAD], &mut pix[o..o + h + PAD]);
-            self.shade_column::<L, RGB>(l, h, pose, dir, tex, key, ends, depth, rooms, pix);
+            self.shade_column::<L, RGB>(l, h, pose, dir, tex, key, ends, depth, rooms, pix, hint);
         }
     }
 
@@ -890,7 +900,7 @@ impl Renderer {
             if t_in > NEAR && it.full {
                 *t_wall = t_wall.min(t_in);
             }
-            crossings.push(Crossing { index: it.index, t_in, t_out, face, rows: [0; 4] });
+            crossings.push(Crossing { index: it.index, t_in, t_out, face, rows: [0; 2] });
         }
     }
 
@@ -908,7 +918,8 @@ impl Renderer {
         let eye = self.camera.eye_height;
         for x in crossings {
             let base = x.index << 2;
-            let [p0, p1, f0, f1] = x.rows.map(usize::from);
+            let [p0, p1, f0, f1] =
+                [x.rows[0] & 0xffff, x.rows[0] >> 16, x.rows[1] & 0xffff, x.rows[1] >> 16].map(|r| r as usize);
             if p0 < p1 {
                 let (dz, face) = match self.boxes.get(x.index as usize) {
                     Some(b) if eye > b.z1 => (eye - b.z1, FACE_TOP),
@@ -927,8 +938,8 @@ impl Renderer {
     /// bottom face from below, between entry and exit, and the front face: rows whose ray is
     /// inside the box's heights at the entry depth.
     #[inline(always)]
-    fn crossing_rows(&self, x: &Crossing) -> [u16; 4] {
-        let Some(b) = self.boxes.get(x.index as usize) else { return [0; 4] };
+    fn crossing_rows(&self, x: &Crossing) -> [u32; 2] {
+        let Some(b) = self.boxes.get(x.index as usize) else { return [0; 2] };
         let h = self.camera.height;
         let eye = self.camera.eye_height;
         let half = h as f32 / 2.0 - 0.5;
@@ -951,11 +962,12 @@ impl Renderer {
 /// top or bottom face, then of the front face): clamped to the image, and empty for a face the
 /// crossing does not show.
 #[inline(always)]
-fn clamp_rows([lo, hi, front_lo, front_hi]: [i32; 4], plane: bool, front: bool, h: usize) -> [u16; 4] {
+fn clamp_rows([lo, hi, front_lo, front_hi]: [i32; 4], plane: bool, front: bool, h: usize) -> [u32; 2] {
     let last = h as i32 - 1;
     let (p0, p1) = if plane && lo.max(0) <= hi.min(last) { (lo.max(0), hi.min(last) + 1) } else { (0, 0) };
     let (f0, f1) = if front { (front_lo.max(0), (front_hi.min(last) + 1).max(0)) } else { (0, 0) };
-    [p0, p1, f0, f1].map(|r| r.clamp(0, i32::from(u16::MAX)) as u16)
+    let [p0, p1, f0, f1] = [p0, p1, f0, f1].map(|r| r.clamp(0, i32::from(u16::MAX)) as u32);
+    [p0 | p1 << 16, f0 | f1 << 16]
 }
 
 /// Whether two columns cross the same boxes at the same depths (bit for bit).
@@ -1031,15 +1043,10 @@ fn depth_test<L: Lanes>(l: L, depth: &mut [f32], keys: &mut [u32], r0: usize, r1
     let mut i = r0 / L::N * L::N;
     while i < r1 {
         let (d, k) = (&mut depth[i..i + L::N], &mut keys[i..i + L::N]);
-        let m = l.lt(tv, l.load(d));
-        if i >= r0 && i + L::N <= r1 {
-            l.store(d, l.select(m, tv, l.load(d)));
-            l.store_i(k, l.select_i(m, kv, l.load_i(k)));
-        } else {
-            let m = l.and(row_mask(l, i, r0, r1), m);
-            l.blend(d, m, tv);
-            l.blend_i(k, m, kv);
-        }
+        // masked everywhere: a branch on whether the vector lies wholly in the run mispredicts
+        let m = l.and(row_mask(l, i, r0, r1), l.lt(tv, l.load(d)));
+        l.blend(d, m, tv);
+        l.blend_i(k, m, kv);
         i += L::N;
     }
 }

@@ -59,12 +59,45 @@ impl Footprints {
     }
 }
 
+/// The column rays of a view along an axis: the same for every position.
+#[derive(Clone, Debug)]
+pub(super) struct AxisView {
+    /// `Pose::axes` of the view.
+    fwd: [f32; 2],
+    right: [f32; 2],
+    /// The depth axis (0 for x, 1 for y), along which every ray's component is `fwd[axis]`.
+    axis: usize,
+    /// Per column: the ray (exactly the grid walk's).
+    dirs: Vec<[f32; 2]>,
+    /// Per column (padded to whole vectors with 0, whose slabs no ray crosses): the inverse of
+    /// the ray's lateral component.
+    inv: Vec<f32>,
+}
+
+/// The views along the axes that the box-major trace can render with `col_x` (each column's
+/// right offset per unit of depth): all four, unless a column looks straight ahead (the middle
+/// column of an odd width), whose ray has no lateral component to invert.
+pub(super) fn axis_views(col_x: &[f32]) -> Vec<AxisView> {
+    (0..4)
+        .filter_map(|k| {
+            let (fwd, right) = Pose { x: 0.0, y: 0.0, yaw: k as f32 * std::f32::consts::FRAC_PI_2 }.axes();
+            let axis = if fwd[1] == 0.0 { 0 } else { 1 };
+            let dirs: Vec<[f32; 2]> =
+                col_x.iter().map(|&cx| [fwd[0] + cx * right[0], fwd[1] + cx * right[1]]).collect();
+            let mut inv: Vec<f32> = dirs.iter().map(|d| 1.0 / d[1 - axis]).collect();
+            let usable = (fwd[axis] == 1.0 || fwd[axis] == -1.0)
+                && right[axis] == 0.0
+                && dirs.iter().all(|d| d[axis] == fwd[axis])
+                && inv.iter().all(|v| v.is_finite());
+            inv.resize(col_x.len().div_ceil(BATCH) * BATCH, 0.0);
+            usable.then_some(AxisView { fwd, right, axis, dirs, inv })
+        })
+        .collect()
+}
+
 /// Per-frame buffers of the box-major trace.
 #[derive(Default)]
 pub(super) struct QuarterScratch {
-    /// Per column (padded to whole vectors with 0, whose slabs no ray crosses): the inverse of
-    /// the ray's component across the view axis.
-    inv: Vec<f32>,
     /// Per column: the entry depth of the nearest full-height box beyond `NEAR`.
     wall: Vec<f32>,
     /// Per box (padded): the first and last column it can cover.
@@ -189,40 +222,24 @@ impl Renderer {
     #[inline(always)]
     pub(super) fn trace_quarter<L: Lanes>(&self, l: L, pose: Pose, s: &mut Scratch) -> bool {
         let (fwd, right) = pose.axes();
-        // the depth axis `a` (the ray's component there is `fwd[a]` in every column) and the
-        // lateral axis `b`
-        let a = match (fwd[0], fwd[1]) {
-            (x, y) if (x == 1.0 || x == -1.0) && y == 0.0 && right[0] == 0.0 => 0,
-            (x, y) if (y == 1.0 || y == -1.0) && x == 0.0 && right[1] == 0.0 => 1,
-            _ => return false,
+        let bits = |v: [f32; 2]| v.map(f32::to_bits);
+        let Some(view) = self.axis_views.iter().find(|v| bits(v.fwd) == bits(fwd) && bits(v.right) == bits(right))
+        else {
+            return false;
         };
-        let b = 1 - a;
+        let (a, b) = (view.axis, 1 - view.axis);
         let w = self.camera.width;
         let nv = w.div_ceil(L::N);
         let Scratch { crossings, dirs, spans, quarter: q, .. } = s;
         crossings.clear();
-        dirs.clear();
         spans.clear();
-        q.inv.clear();
-        for &cx in &self.col_x[..w] {
-            // exactly the walk's ray
-            let dir = [fwd[0] + cx * right[0], fwd[1] + cx * right[1]];
-            if dir[a] != fwd[a] {
-                return false;
-            }
-            let inv = 1.0 / dir[b];
-            if !inv.is_finite() {
-                return false;
-            }
-            dirs.push(dir);
-            q.inv.push(inv);
-        }
-        q.inv.resize(nv * L::N, 0.0);
+        dirs.clear();
+        dirs.extend_from_slice(&view.dirs);
         q.wall.clear();
         q.wall.resize(nv * L::N, super::FAR);
         q.count.clear();
         q.count.resize(w, 0);
-        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 4] });
+        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 2] });
 
         let foot = &self.foot;
         let p = [pose.x, pose.y];
@@ -239,7 +256,7 @@ impl Renderer {
                 continue;
             }
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let Hit { t_in, hit, .. } = frame.test(l, foot, i, v, &q.inv);
+                let Hit { t_in, hit, .. } = frame.test(l, foot, i, v, &view.inv);
                 let wall = &mut q.wall[v * L::N..(v + 1) * L::N];
                 let old = l.load(wall);
                 let m = l.and(l.and(hit, l.lt(frame.near, t_in)), l.lt(t_in, old));
@@ -251,26 +268,27 @@ impl Renderer {
         for &(i, c0, c1) in &q.seen {
             let iu = i as usize;
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, foot, iu, v, &q.inv);
+                let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, foot, iu, v, &view.inv);
                 let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
                 // in front of the wall: `t_in <= wall`
                 let mut bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
                 if bits == 0 {
                     continue;
                 }
-                let (mut ti, mut to) = ([0.0f32; 8], [0.0f32; 8]);
-                l.store(&mut ti[..L::N], t_in);
-                l.store(&mut to[..L::N], t_out);
-                let xf = l.mask_bits(x_face);
                 let Some(bx) = self.boxes.get(iu) else { continue };
                 let plane = eye > bx.z1 || eye < bx.z0;
                 let bounds = frame.rows(l, [bx.z0, bx.z1], t_in, t_out, t_near);
-                let mut rows = [[0u32; 8]; 4];
-                for (r, v) in rows.iter_mut().zip(frame.clamp(l, bounds, plane, l.lt(frame.near, t_in))) {
-                    l.store_i(&mut r[..L::N], v);
-                }
+                let [p0, p1, f0, f1] = frame.clamp(l, bounds, plane, l.lt(frame.near, t_in));
+                // the lanes' fields, for the crossings to pick up
+                let (mut ti, mut to) = ([0.0f32; 8], [0.0f32; 8]);
+                let (mut faces, mut planes, mut fronts) = ([0u32; 8], [0u32; 8], [0u32; 8]);
+                l.store(&mut ti[..L::N], t_in);
+                l.store(&mut to[..L::N], t_out);
+                l.store_i(&mut faces[..L::N], l.select_i(x_face, l.splat_i(FACE_X), l.splat_i(FACE_Y)));
+                l.store_i(&mut planes[..L::N], l.or(p0, l.shl::<16>(p1)));
+                l.store_i(&mut fronts[..L::N], l.or(f0, l.shl::<16>(f1)));
                 while bits != 0 {
-                    let lane = bits.trailing_zeros() as usize;
+                    let lane = bits.trailing_zeros() as usize & 7;
                     bits &= bits - 1;
                     let c = v * L::N + lane;
                     let (Some(n), true) = (q.count.get_mut(c), c < w) else { continue };
@@ -278,9 +296,13 @@ impl Renderer {
                         overflow = true;
                         continue;
                     }
-                    let face = if xf >> lane & 1 != 0 { FACE_X } else { FACE_Y };
-                    let rows = [0, 1, 2, 3].map(|k| rows[k][lane] as u16);
-                    q.lists[c * CAP + *n as usize] = Crossing { index: i, t_in: ti[lane], t_out: to[lane], face, rows };
+                    q.lists[c * CAP + *n as usize] = Crossing {
+                        index: i,
+                        t_in: ti[lane],
+                        t_out: to[lane],
+                        face: faces[lane],
+                        rows: [planes[lane], fronts[lane]],
+                    };
                     *n += 1;
                 }
             }

@@ -197,7 +197,22 @@ fn fill<L: Lanes>(l: L, pix: &mut [u32], a: usize, b: usize, p: u32) {
     }
 }
 
+/// The room under the camera and its `room_rects` rectangle, in which most floor runs lie.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct RoomHint {
+    room: usize,
+    /// Empty (min > max) where the camera stands in no room's rectangle.
+    rect: [i32; 4],
+}
+
 impl Renderer {
+    /// The `RoomHint` of a camera position.
+    pub(super) fn room_hint(&self, pose: Pose) -> RoomHint {
+        let room = self.room_at(pose.x, pose.y);
+        let rect = self.room_rects.get(room).copied().unwrap_or([0, 0, -1, -1]);
+        RoomHint { room, rect }
+    }
+
     /// Shades one column: `keys` and `depth` are its rows from `fill_rows`, `ends` its runs,
     /// `pix` receives its pixels (colour too if `RGB`, else only the class); each slice holds
     /// whole vectors of rows past the last row.
@@ -215,13 +230,14 @@ impl Renderer {
         depth: &[f32],
         rooms: &mut [u32],
         pix: &mut [u32],
+        hint: RoomHint,
     ) {
         let mut r = 0;
         while r < h {
             let key = keys[r];
             let end = (next_end(ends, r) + 1).min(h);
             if key == KEY_FLOOR || key == KEY_CEILING {
-                self.shade_plane::<L, RGB>(l, pose, dir, tex, key == KEY_FLOOR, r, end, rooms, pix);
+                self.shade_plane::<L, RGB>(l, pose, dir, tex, key == KEY_FLOOR, r, end, rooms, pix, hint);
             } else {
                 self.shade_box::<L, RGB>(l, pose, dir, tex, key, r, end, depth, pix);
             }
@@ -250,7 +266,7 @@ impl Renderer {
     /// monotonic in the depth, and the depths are monotonic over floor or ceiling rows), so in
     /// the rectangle too.
     #[inline(always)]
-    fn run_room(&self, pose: Pose, dir: [f32; 2], r: usize, end: usize) -> Option<usize> {
+    fn run_room(&self, pose: Pose, dir: [f32; 2], r: usize, end: usize, hint: RoomHint) -> Option<usize> {
         let (ta, tb) = (self.plane_depth[r], self.plane_depth[end - 1]);
         let scene = &*self.scene;
         let lookup = |gx: i32, gy: i32| {
@@ -275,12 +291,18 @@ impl Renderer {
                     return None;
                 }
                 let g = _mm_cvttps_epi32(_mm_mul_ps(p, _mm_set1_ps(1.0 / ROOM_CELL)));
+                // both cells in the camera's room's rectangle: that room, without a lookup
+                let inside = |rect: [i32; 4]| {
+                    let rect = _mm_loadu_si128(rect.as_ptr().cast());
+                    let (lo, hi) = (_mm_shuffle_epi32::<0b01_00_01_00>(rect), _mm_shuffle_epi32::<0b11_10_11_10>(rect));
+                    _mm_movemask_epi8(_mm_or_si128(_mm_cmpgt_epi32(lo, g), _mm_cmpgt_epi32(g, hi))) == 0
+                };
+                if inside(hint.rect) {
+                    return Some(hint.room);
+                }
                 let (ax, ay) = (_mm_cvtsi128_si32(g), _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(g)));
                 let (room, rect) = lookup(ax, ay)?;
-                let rect = _mm_loadu_si128(rect.as_ptr().cast());
-                let (lo, hi) = (_mm_shuffle_epi32::<0b01_00_01_00>(rect), _mm_shuffle_epi32::<0b11_10_11_10>(rect));
-                let out = _mm_or_si128(_mm_cmpgt_epi32(lo, g), _mm_cmpgt_epi32(g, hi));
-                (_mm_movemask_epi8(out) == 0).then_some(room)
+                inside(rect).then_some(room)
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -291,9 +313,16 @@ impl Renderer {
                 (x >= 0.0 && y >= 0.0).then(|| ((x * (1.0 / ROOM_CELL)) as i32, (y * (1.0 / ROOM_CELL)) as i32))
             };
             let ((ax, ay), (bx, by)) = (cell(ta)?, cell(tb)?);
-            let (room, [x0, y0, x1, y1]) = lookup(ax, ay)?;
-            let within = |x: i32, y: i32| x >= x0 && x <= x1 && y >= y0 && y <= y1;
-            (within(ax, ay) && within(bx, by)).then_some(room)
+            let inside = |[x0, y0, x1, y1]: [i32; 4]| {
+                let within = |x: i32, y: i32| x >= x0 && x <= x1 && y >= y0 && y <= y1;
+                within(ax, ay) && within(bx, by)
+            };
+            // both cells in the camera's room's rectangle: that room, without a lookup
+            if inside(hint.rect) {
+                return Some(hint.room);
+            }
+            let (room, rect) = lookup(ax, ay)?;
+            inside(rect).then_some(room)
         }
     }
 
@@ -311,8 +340,9 @@ impl Renderer {
         end: usize,
         rooms: &mut [u32],
         pix: &mut [u32],
+        hint: RoomHint,
     ) {
-        if let Some(room) = self.run_room(pose, dir, r, end) {
+        if let Some(room) = self.run_room(pose, dir, r, end, hint) {
             // one room under every row: the runs below with one lookup
             if !floor {
                 if RGB {

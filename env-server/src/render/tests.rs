@@ -536,9 +536,9 @@ fn the_box_major_trace_finds_the_grid_walks_crossings() {
                             s.crossings[s.spans[c].0 as usize..s.spans[c].1 as usize].iter().map(key).collect();
                         // the same crossings in front of the nearest wall; at its depth, the walk
                         // keeps the boxes it happened to visit before the wall, this trace all
-                        let wall = |v: &[(u32, u32, u32, u32, [u16; 4])]| v.last().map(|x| f32::from_bits(x.2));
+                        let wall = |v: &[(u32, u32, u32, u32, [u32; 2])]| v.last().map(|x| f32::from_bits(x.2));
                         assert_eq!(wall(&ours), wall(&walk), "{pose:?} {simd:?} column {c}");
-                        let front = |v: &[(u32, u32, u32, u32, [u16; 4])]| {
+                        let front = |v: &[(u32, u32, u32, u32, [u32; 2])]| {
                             v.iter().filter(|x| Some(f32::from_bits(x.2)) < wall(v)).copied().collect::<Vec<_>>()
                         };
                         assert_eq!(front(&ours), front(&walk), "{pose:?} {simd:?} column {c}");

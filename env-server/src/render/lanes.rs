@@ -92,6 +92,7 @@ pub(crate) trait Lanes: Copy {
     fn float(self, a: Self::I) -> Self::F;
     fn and(self, a: Self::I, b: Self::I) -> Self::I;
     fn or(self, a: Self::I, b: Self::I) -> Self::I;
+    fn xor(self, a: Self::I, b: Self::I) -> Self::I;
     fn add_i(self, a: Self::I, b: Self::I) -> Self::I;
     /// The low 32 bits of the lane products.
     fn mul_i(self, a: Self::I, b: Self::I) -> Self::I;
@@ -220,6 +221,10 @@ impl Lanes for Scalar {
     #[inline(always)]
     fn or(self, a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
         map!(a, b, |x, y| x | y)
+    }
+    #[inline(always)]
+    fn xor(self, a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
+        map!(a, b, |x, y| x ^ y)
     }
     #[inline(always)]
     fn add_i(self, a: [u32; 4], b: [u32; 4]) -> [u32; 4] {
@@ -395,6 +400,10 @@ mod x86 {
             unsafe { _mm_or_si128(a, b) }
         }
         #[inline(always)]
+        fn xor(self, a: __m128i, b: __m128i) -> __m128i {
+            unsafe { _mm_xor_si128(a, b) }
+        }
+        #[inline(always)]
         fn add_i(self, a: __m128i, b: __m128i) -> __m128i {
             unsafe { _mm_add_epi32(a, b) }
         }
@@ -566,6 +575,10 @@ mod x86 {
         #[inline(always)]
         fn or(self, a: __m256i, b: __m256i) -> __m256i {
             unsafe { _mm256_or_si256(a, b) }
+        }
+        #[inline(always)]
+        fn xor(self, a: __m256i, b: __m256i) -> __m256i {
+            unsafe { _mm256_xor_si256(a, b) }
         }
         #[inline(always)]
         fn add_i(self, a: __m256i, b: __m256i) -> __m256i {

@@ -30,28 +30,101 @@ pub(super) struct Textures {
 
 const PATTERNS: usize = 5;
 
+/// The patterns' shades: the darker stripe, the darker checker square, noise and plank shades as
+/// `base + (hash & 0xff) * step`, and the plank joints.
+const STRIPE: f32 = 0.84;
+const CHECKER: f32 = 0.78;
+const NOISE: (f32, f32) = (0.82, 0.18 / 255.0);
+const PLANK: (f32, f32) = (0.86, 0.14 / 255.0);
+const PLANK_EDGE: f32 = 0.7;
+
+/// A texel of shade `f` (0..=1): a brightness factor 1..=256.
+fn level(f: f32) -> u16 {
+    u16::from((f.clamp(0.0, 1.0) * 255.0) as u8) + 1
+}
+
+/// `level` per lane, for shades in 0..=1 and above.
+#[inline(always)]
+fn level_lanes<L: Lanes>(l: L, f: L::F) -> L::I {
+    let one = l.splat(1.0);
+    let f = l.select(l.lt(one, f), one, f);
+    l.add_i(l.trunc(l.mul(f, l.splat(255.0))), l.splat_i(1))
+}
+
+/// `hash2` per lane.
+#[inline(always)]
+fn hash2_lanes<L: Lanes>(l: L, a: L::I, b: L::I) -> L::I {
+    let h = l.xor(l.mul_i(a, l.splat_i(0x9E37_79B1)), l.mul_i(b, l.splat_i(0x85EB_CA77)));
+    let h = l.mul_i(l.xor(h, l.shr::<15>(h)), l.splat_i(0x2C1B_3C6D));
+    l.xor(h, l.shr::<12>(h))
+}
+
+/// The texels of pattern `P` (1 stripes, 2 checker, 3 noise, 4 planks) at texel coordinates
+/// `x`, `y` (0..TEX), computed as `Textures::build` computes its maps: no lookup, so no wait for
+/// a gather (the short runs of a column leave the core little to overlap it with).
+#[inline(always)]
+fn texel<L: Lanes, const P: u8>(l: L, x: L::I, y: L::I) -> L::I {
+    let half = l.splat_i(TEX as u32 / 2);
+    let (full, zero) = (l.splat_i(256), l.splat_i(0));
+    match P {
+        1 => l.select_i(l.gt_i(half, x), full, l.splat_i(u32::from(level(STRIPE)))),
+        2 => {
+            let same = l.eq_i(l.and(x, half), l.and(y, half));
+            l.select_i(same, full, l.splat_i(u32::from(level(CHECKER))))
+        }
+        3 => {
+            let h = hash2_lanes(l, l.shr::<2>(x), l.shr::<2>(y));
+            level_lanes(l, l.add(l.splat(NOISE.0), l.mul(l.float(l.and(h, l.splat_i(0xff))), l.splat(NOISE.1))))
+        }
+        _ => {
+            let row = l.shr::<3>(y);
+            let xo = l.add_i(x, l.and(hash2_lanes(l, row, l.splat_i(7)), l.splat_i(TEX as u32 - 1)));
+            let h = hash2_lanes(l, row, l.shr::<5>(xo));
+            let shade =
+                level_lanes(l, l.add(l.splat(PLANK.0), l.mul(l.float(l.and(h, l.splat_i(0xff))), l.splat(PLANK.1))));
+            let edge = l.or(l.eq_i(l.and(y, l.splat_i(7)), zero), l.eq_i(l.and(xo, l.splat_i(31)), zero));
+            l.select_i(edge, l.splat_i(u32::from(level(PLANK_EDGE))), shade)
+        }
+    }
+}
+
+/// The texel coordinates of texture coordinates (u, v), wrapping.
+#[inline(always)]
+fn texel_xy<L: Lanes>(l: L, u: L::F, v: L::F) -> (L::I, L::I) {
+    let (magic, mask) = (l.splat(MAGIC), l.splat_i(TEX as u32 - 1));
+    (l.and(l.bits(l.add(u, magic)), mask), l.and(l.bits(l.add(v, magic)), mask))
+}
+
+/// The texels of pattern `P` at texture coordinates (u, v): computed for the patterns `texel`
+/// knows, else (`P = 0`) read from `map`.
+#[inline(always)]
+fn lookup<L: Lanes, const P: u8>(l: L, map: &[u16], u: L::F, v: L::F) -> L::I {
+    let (x, y) = texel_xy(l, u, v);
+    if P == 0 { l.gather16(map, l.or(l.shl::<6>(y), x)) } else { texel::<L, P>(l, x, y) }
+}
+
 impl Textures {
     fn build() -> Textures {
         let half = TEX / 2;
         let maps: [&dyn Fn(usize, usize) -> f32; PATTERNS] = [
             &|_, _| 1.0,
-            &|x, _| if x < half { 1.0 } else { 0.84 },
-            &|x, y| if (x < half) == (y < half) { 1.0 } else { 0.78 },
-            &|x, y| 0.82 + (hash2((x / 4) as i32, (y / 4) as i32) & 0xff) as f32 * (0.18 / 255.0),
+            &|x, _| if x < half { 1.0 } else { STRIPE },
+            &|x, y| if (x < half) == (y < half) { 1.0 } else { CHECKER },
+            &|x, y| NOISE.0 + (hash2((x / 4) as i32, (y / 4) as i32) & 0xff) as f32 * NOISE.1,
             &|x, y| {
                 let row = (y / 8) as i32;
                 let off = (hash2(row, 7) % TEX as u32) as usize;
                 let plank = ((x + off) / 32) as i32;
                 if y.is_multiple_of(8) || (x + off).is_multiple_of(32) {
-                    0.7
+                    PLANK_EDGE
                 } else {
-                    0.86 + (hash2(row, plank) & 0xff) as f32 * (0.14 / 255.0)
+                    PLANK.0 + (hash2(row, plank) & 0xff) as f32 * PLANK.1
                 }
             },
         ];
         let mut texels = Vec::with_capacity(PATTERNS * TEX * TEX + 1);
         for f in maps {
-            texels.extend((0..TEX * TEX).map(|i| u16::from((f(i % TEX, i / TEX).clamp(0.0, 1.0) * 255.0) as u8) + 1));
+            texels.extend((0..TEX * TEX).map(|i| level(f(i % TEX, i / TEX))));
         }
         texels.push(256);
         Textures { texels }
@@ -109,15 +182,6 @@ impl<L: Lanes> Colour<L> {
         let g = l.and(l.mul16(k, self.g), self.mask_g);
         l.or(l.or(rb, g), self.class)
     }
-}
-
-/// The texel index of texture coordinates (u, v), wrapping.
-#[inline(always)]
-fn texel_index<L: Lanes>(l: L, u: L::F, v: L::F) -> L::I {
-    let (magic, mask) = (l.splat(MAGIC), l.splat_i(TEX as u32 - 1));
-    let x = l.and(l.bits(l.add(u, magic)), mask);
-    let y = l.and(l.bits(l.add(v, magic)), mask);
-    l.or(l.shl::<6>(y), x)
 }
 
 /// The end of the run of entries equal to `v[r]` that starts at `r`, at most `limit` (`v` holds
@@ -467,13 +531,35 @@ impl Renderer {
         let (slant, kb) = (l.splat(0.37), l.splat_i(kb));
         let colour = Colour::new(l, paint.rgb, class);
         let map = tex.map(paint.tex);
-        let mut i = r;
-        while i < end {
-            let vk = l.sub(vk0, l.mul(l.load(&self.row_y[i..i + L::N]), dvk));
-            let idx = texel_index(l, l.add(uk, l.mul(slant, vk)), vk);
-            let k = l.shr::<8>(l.mul16(kb, l.gather16(map, idx)));
-            put(l, pix, i, colour.at(l, k));
-            i += L::N;
+        let row_y = &self.row_y[..];
+        #[inline(always)]
+        #[allow(clippy::too_many_arguments)]
+        fn run<L: Lanes, const P: u8>(
+            l: L,
+            map: &[u16],
+            row_y: &[f32],
+            [vk0, dvk, uk, slant]: [L::F; 4],
+            kb: L::I,
+            colour: Colour<L>,
+            r: usize,
+            end: usize,
+            pix: &mut [u32],
+        ) {
+            let mut i = r;
+            while i < end {
+                let vk = l.sub(vk0, l.mul(l.load(&row_y[i..i + L::N]), dvk));
+                let k = l.shr::<8>(l.mul16(kb, lookup::<L, P>(l, map, l.add(uk, l.mul(slant, vk)), vk)));
+                put(l, pix, i, colour.at(l, k));
+                i += L::N;
+            }
+        }
+        let v = [vk0, dvk, uk, slant];
+        match paint.tex {
+            1 => run::<L, 1>(l, map, row_y, v, kb, colour, r, end, pix),
+            2 => run::<L, 2>(l, map, row_y, v, kb, colour, r, end, pix),
+            3 => run::<L, 3>(l, map, row_y, v, kb, colour, r, end, pix),
+            4 => run::<L, 4>(l, map, row_y, v, kb, colour, r, end, pix),
+            _ => run::<L, 0>(l, map, row_y, v, kb, colour, r, end, pix),
         }
     }
 }
@@ -509,12 +595,36 @@ fn horizontal<L: Lanes>(
     let (ax, bx) = (l.splat(pose.x * paint.k), l.splat(dir[0] * paint.k));
     let (ay, by) = (l.splat(pose.y * paint.k), l.splat(dir[1] * paint.k));
     let map = tex.map(paint.tex);
-    while i < b {
-        let tv = l.load(&t[i..i + L::N]);
-        let idx = texel_index(l, l.add(ax, l.mul(tv, bx)), l.add(ay, l.mul(tv, by)));
-        let k = l.shr::<8>(l.mul16(bright(tv, &kb[i..i + L::N]), l.gather16(map, idx)));
-        put(l, pix, i, colour.at(l, k));
-        i += L::N;
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn run<L: Lanes, const P: u8>(
+        l: L,
+        map: &[u16],
+        [ax, bx, ay, by]: [L::F; 4],
+        colour: Colour<L>,
+        t: &[f32],
+        kb: &[u32],
+        bright: &impl Fn(L::F, &[u32]) -> L::I,
+        a: usize,
+        b: usize,
+        pix: &mut [u32],
+    ) {
+        let mut i = a;
+        while i < b {
+            let tv = l.load(&t[i..i + L::N]);
+            let texels = lookup::<L, P>(l, map, l.add(ax, l.mul(tv, bx)), l.add(ay, l.mul(tv, by)));
+            let k = l.shr::<8>(l.mul16(bright(tv, &kb[i..i + L::N]), texels));
+            put(l, pix, i, colour.at(l, k));
+            i += L::N;
+        }
+    }
+    let c = [ax, bx, ay, by];
+    match paint.tex {
+        1 => run::<L, 1>(l, map, c, colour, t, kb, &bright, a, b, pix),
+        2 => run::<L, 2>(l, map, c, colour, t, kb, &bright, a, b, pix),
+        3 => run::<L, 3>(l, map, c, colour, t, kb, &bright, a, b, pix),
+        4 => run::<L, 4>(l, map, c, colour, t, kb, &bright, a, b, pix),
+        _ => run::<L, 0>(l, map, c, colour, t, kb, &bright, a, b, pix),
     }
 }
 
@@ -615,4 +725,49 @@ fn transpose8(rows: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m25
         _mm256_permute2f128_ps::<0x31>(u2, u6),
         _mm256_permute2f128_ps::<0x31>(u3, u7),
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::lanes::Scalar;
+
+    /// `texel` for every texel of pattern `P` with lanes `l`, row by row.
+    fn computed<L: Lanes, const P: u8>(l: L) -> Vec<u16> {
+        let mut out = vec![0u32; TEX * TEX + 8];
+        for i in (0..TEX * TEX).step_by(L::N) {
+            let x = l.add_i(l.iota(), l.splat_i((i % TEX) as u32));
+            let y = l.splat_i((i / TEX) as u32);
+            l.store_i(&mut out[i..i + L::N], texel::<L, P>(l, x, y));
+        }
+        out[..TEX * TEX].iter().map(|&v| v as u16).collect()
+    }
+
+    fn check<L: Lanes>(l: L) {
+        let tex = textures();
+        let maps: [(u8, Vec<u16>); 4] =
+            [(1, computed::<L, 1>(l)), (2, computed::<L, 2>(l)), (3, computed::<L, 3>(l)), (4, computed::<L, 4>(l))];
+        for (p, texels) in maps {
+            assert_eq!(texels, tex.map(p)[..TEX * TEX], "pattern {p}");
+        }
+    }
+
+    #[test]
+    fn computed_texels_are_the_texture_maps() {
+        check(Scalar);
+        #[cfg(target_arch = "x86_64")]
+        {
+            check(crate::render::lanes::Sse2::new());
+            if let Some(l) = crate::render::lanes::Avx2::new() {
+                // SAFETY: the token proves that this CPU has AVX2
+                unsafe { check_avx2(l) }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn check_avx2(l: crate::render::lanes::Avx2) {
+        check(l);
+    }
 }

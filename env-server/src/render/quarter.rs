@@ -105,8 +105,7 @@ pub(super) struct QuarterScratch {
     hi: Vec<u32>,
     /// The boxes in view: index, first and last column.
     seen: Vec<(u32, u32, u32)>,
-    /// `CAP` crossings per column, and how many each holds.
-    lists: Vec<Crossing>,
+    /// How many crossings each column holds (in `CAP` slots of `Scratch::crossings`).
     count: Vec<u32>,
 }
 
@@ -216,7 +215,8 @@ impl<L: Lanes> Frame<L> {
 }
 
 impl Renderer {
-    /// The box-major trace (see the module doc) into `s.crossings`, `s.spans` and `s.dirs`, if
+    /// The box-major trace (see the module doc) into `s.crossings` (`CAP` slots per column, of
+    /// which `s.spans` tells the used ones), `s.spans` and `s.dirs`, if
     /// `pose` looks along an axis; false (with nothing meaningful written) if the frame needs the
     /// grid walk.
     #[inline(always)]
@@ -231,7 +231,8 @@ impl Renderer {
         let w = self.camera.width;
         let nv = w.div_ceil(L::N);
         let Scratch { crossings, dirs, spans, quarter: q, .. } = s;
-        crossings.clear();
+        // `CAP` slots per column, in place: the spans point into them
+        crossings.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 2] });
         spans.clear();
         dirs.clear();
         dirs.extend_from_slice(&view.dirs);
@@ -239,7 +240,6 @@ impl Renderer {
         q.wall.resize(nv * L::N, super::FAR);
         q.count.clear();
         q.count.resize(w, 0);
-        q.lists.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 2] });
 
         let foot = &self.foot;
         let p = [pose.x, pose.y];
@@ -296,7 +296,7 @@ impl Renderer {
                         overflow = true;
                         continue;
                     }
-                    q.lists[c * CAP + *n as usize] = Crossing {
+                    crossings[c * CAP + *n as usize] = Crossing {
                         index: i,
                         t_in: ti[lane],
                         t_out: to[lane],
@@ -311,7 +311,8 @@ impl Renderer {
             return false;
         }
         for (c, &n) in q.count.iter().enumerate() {
-            let xs = &mut q.lists[c * CAP..c * CAP + n as usize];
+            let start = c * CAP;
+            let xs = &mut crossings[start..start + n as usize];
             // appended in box order: a stable sort by entry depth orders by (depth, index)
             for i in 1..xs.len() {
                 let x = xs[i];
@@ -322,9 +323,7 @@ impl Renderer {
                 }
                 xs[j] = x;
             }
-            let start = crossings.len() as u32;
-            crossings.extend_from_slice(xs);
-            spans.push((start, crossings.len() as u32));
+            spans.push((start as u32, (start + n as usize) as u32));
         }
         true
     }

@@ -303,7 +303,7 @@ impl Renderer {
             if key == KEY_FLOOR || key == KEY_CEILING {
                 self.shade_plane::<L, RGB>(l, pose, dir, tex, key == KEY_FLOOR, r, end, rooms, pix, hint);
             } else {
-                self.shade_box::<L, RGB>(l, pose, dir, tex, key, r, end, depth, pix);
+                self.shade_box::<L, RGB>(l, pose, dir, tex, key, r, end, depth, pix, hint);
             }
             r = end;
         }
@@ -313,11 +313,22 @@ impl Renderer {
     /// saturating `i32` truncation gives the same cells for the same points.
     #[inline(always)]
     fn room_at(&self, x: f32, y: f32) -> usize {
+        self.room_near(x, y, RoomHint { room: 0, rect: [0, 0, -1, -1] })
+    }
+
+    /// `room_at`, without the lookup for points in the hint's rectangle.
+    #[inline(always)]
+    fn room_near(&self, x: f32, y: f32, hint: RoomHint) -> usize {
         let scene = &*self.scene;
         if x < 0.0 || y < 0.0 {
             return usize::from(NO_ROOM);
         }
-        let (gx, gy) = ((x * (1.0 / ROOM_CELL)) as i32 as usize, (y * (1.0 / ROOM_CELL)) as i32 as usize);
+        let (gx, gy) = ((x * (1.0 / ROOM_CELL)) as i32, (y * (1.0 / ROOM_CELL)) as i32);
+        let [x0, y0, x1, y1] = hint.rect;
+        if gx >= x0 && gx <= x1 && gy >= y0 && gy <= y1 {
+            return hint.room;
+        }
+        let (gx, gy) = (gx as usize, gy as usize);
         if gx >= scene.room_nx || gy >= scene.room_ny {
             return usize::from(NO_ROOM);
         }
@@ -495,6 +506,7 @@ impl Renderer {
         end: usize,
         depth: &[f32],
         pix: &mut [u32],
+        hint: RoomHint,
     ) {
         let Some(b) = self.boxes.get((key >> 2) as usize) else {
             return fill(l, pix, r, end, 0);
@@ -509,7 +521,7 @@ impl Renderer {
         let paint = if b.room_faced {
             // a wall takes the paint of the room its face looks into
             let back = 0.06;
-            let room = self.room_at(px - back * dir[0], py - back * dir[1]);
+            let room = self.room_near(px - back * dir[0], py - back * dir[1], hint);
             self.wall_paint.get(room).copied().unwrap_or(b.paint)
         } else {
             b.paint

@@ -139,22 +139,28 @@ struct Frame<L: Lanes> {
 }
 
 impl<L: Lanes> Frame<L> {
-    /// The slab test of `slab` for box `i` across the columns of vector `v` (`inv`: the rays'
-    /// inverse lateral components).
+    /// The per-box part of the slab test of box `i`: its near and far entry along the depth
+    /// axis (the same for every column), and its lateral sides relative to the camera.
     #[inline(always)]
-    fn test(&self, l: L, foot: &Footprints, i: usize, v: usize, inv: &[f32]) -> Hit<L> {
+    fn slab(&self, foot: &Footprints, i: usize) -> [f32; 4] {
         let (a, b, p) = (self.a, 1 - self.a, self.p);
-        // the depth axis's slab is the same for every column
-        let ta0 = l.splat((foot.fp[a][i] - p[a]) * self.inv_a);
-        let ta1 = l.splat((foot.fp[a + 2][i] - p[a]) * self.inv_a);
+        let ta0 = (foot.fp[a][i] - p[a]) * self.inv_a;
+        let ta1 = (foot.fp[a + 2][i] - p[a]) * self.inv_a;
+        // `slab`'s `min_ps(x, y)` is `if x < y { x } else { y }`
+        let (near, far) = if ta0 < ta1 { (ta0, ta1) } else { (ta1, ta0) };
+        [near, far, foot.fp[b][i] - p[b], foot.fp[b + 2][i] - p[b]]
+    }
+
+    /// The slab test of `slab` for a box (`Frame::slab`) across the columns of vector `v`
+    /// (`inv`: the rays' inverse lateral components).
+    #[inline(always)]
+    fn test(&self, l: L, [near, far, lo, hi]: [f32; 4], v: usize, inv: &[f32]) -> Hit<L> {
         let iv = l.load(&inv[v * L::N..(v + 1) * L::N]);
-        let tb0 = l.mul(l.splat(foot.fp[b][i] - p[b]), iv);
-        let tb1 = l.mul(l.splat(foot.fp[b + 2][i] - p[b]), iv);
-        let (tx0, tx1, ty0, ty1) = if a == 0 { (ta0, ta1, tb0, tb1) } else { (tb0, tb1, ta0, ta1) };
-        // `slab`, a column per lane: `min_ps(x, y)` is `select(x < y, x, y)`
-        let (mx, my) = (l.lt(tx0, tx1), l.lt(ty0, ty1));
-        let (txn, txf) = (l.select(mx, tx0, tx1), l.select(mx, tx1, tx0));
-        let (tyn, tyf) = (l.select(my, ty0, ty1), l.select(my, ty1, ty0));
+        let (tb0, tb1) = (l.mul(l.splat(lo), iv), l.mul(l.splat(hi), iv));
+        let m = l.lt(tb0, tb1);
+        let (bn, bf) = (l.select(m, tb0, tb1), l.select(m, tb1, tb0));
+        let (an, af) = (l.splat(near), l.splat(far));
+        let (txn, txf, tyn, tyf) = if self.a == 0 { (an, af, bn, bf) } else { (bn, bf, an, af) };
         let x_face = l.lt(tyn, txn);
         let t_in = l.select(x_face, txn, tyn);
         let t_near = l.select(l.lt(self.near, t_in), t_in, self.near);
@@ -255,8 +261,9 @@ impl Renderer {
             if !foot.full[i] {
                 continue;
             }
+            let slab = frame.slab(foot, i);
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let Hit { t_in, hit, .. } = frame.test(l, foot, i, v, &view.inv);
+                let Hit { t_in, hit, .. } = frame.test(l, slab, v, &view.inv);
                 let wall = &mut q.wall[v * L::N..(v + 1) * L::N];
                 let old = l.load(wall);
                 let m = l.and(l.and(hit, l.lt(frame.near, t_in)), l.lt(t_in, old));
@@ -267,8 +274,9 @@ impl Renderer {
         let mut overflow = false;
         for &(i, c0, c1) in &q.seen {
             let iu = i as usize;
+            let slab = frame.slab(foot, iu);
             for v in c0 as usize / L::N..=c1 as usize / L::N {
-                let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, foot, iu, v, &view.inv);
+                let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, slab, v, &view.inv);
                 let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
                 // in front of the wall: `t_in <= wall`
                 let mut bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));

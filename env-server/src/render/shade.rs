@@ -43,11 +43,10 @@ fn level(f: f32) -> u16 {
     u16::from((f.clamp(0.0, 1.0) * 255.0) as u8) + 1
 }
 
-/// `level` per lane, for shades in 0..=1 and above.
+/// `level` per lane, for shades in 0..256 / 255 (where `level` clamps nothing that changes
+/// the truncated value: `f * 255` stays below 256).
 #[inline(always)]
 fn level_lanes<L: Lanes>(l: L, f: L::F) -> L::I {
-    let one = l.splat(1.0);
-    let f = l.select(l.lt(one, f), one, f);
     l.add_i(l.trunc(l.mul(f, l.splat(255.0))), l.splat_i(1))
 }
 

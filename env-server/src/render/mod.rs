@@ -189,7 +189,8 @@ struct Crossing {
 
 #[derive(Default)]
 struct Scratch {
-    /// Every column's crossings, column after column.
+    /// Every column's crossings, column after column (after the grid walk) or in `CAP` slots
+    /// per column (after the box-major trace); `spans` says where.
     crossings: Vec<Crossing>,
     /// Per box: the column in which it was last collected, so that a box bucketed in many cells
     /// is tested once per column.

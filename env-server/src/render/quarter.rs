@@ -8,7 +8,8 @@
 //! time: first for the floor-to-ceiling boxes, whose nearest entry per column is the wall that
 //! hides everything behind it, then for every box, keeping the crossings in front of that wall.
 //! No grid walk, no per-box stamps, and the tests branch once per vector of columns, where the
-//! walk branched per cell and per box.
+//! walk branched per cell and per box. The same vector pass computes the rows each crossing's
+//! faces cover (`Crossing::rows`), and each column's crossings stay in `CAP` slots of their own.
 //!
 //! The crossings are those the grid walk finds: every box whose slab the ray crosses beyond
 //! `NEAR` with an entry no deeper than the nearest full-height entry beyond `NEAR`, sorted by

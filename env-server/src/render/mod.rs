@@ -827,9 +827,11 @@ impl Renderer {
                     }
                 }
             } else {
-                // a ray starting outside the grid walks in until it enters it (or never does)
+                // a ray starting outside the grid walks in until it enters it (or never does);
+                // a ray that is not finite (a pose that is not) stops at once: its grid steps
+                // would never reach the grid or `FAR`
                 loop {
-                    if t_enter > t_wall || t_enter >= FAR {
+                    if !(t_enter <= t_wall && t_enter < FAR) {
                         break;
                     }
                     if gx >= 0 && gy >= 0 && gx < nx && gy < ny {
@@ -1132,11 +1134,12 @@ fn row_bounds(num: [f32; 4], den: [f32; 4], f: f32, half: f32) -> [i32; 4] {
     }
 }
 
-/// `floor` as an integer without a libm call (x86-64 baseline has no SSE4.1 `roundss`).
+/// `floor` as an integer without a libm call (x86-64 baseline has no SSE4.1 `roundss`),
+/// saturating like `as` (`-inf` and values below `i32::MIN` give `i32::MIN`).
 #[inline(always)]
 fn ifloor(x: f32) -> i32 {
     let i = x as i32;
-    i - i32::from((i as f32) > x)
+    i.saturating_sub(i32::from((i as f32) > x))
 }
 
 #[cfg(test)]

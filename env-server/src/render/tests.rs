@@ -575,3 +575,23 @@ fn views_off_the_axes_and_odd_widths_take_the_grid_walk() {
     s.fit(63, 64, r.boxes.len());
     assert!(!odd.trace_quarter(Scalar, along, &mut s));
 }
+
+/// (A ray from a pose at infinity used to walk the grid for billions of steps per column.)
+#[test]
+fn poses_that_are_not_finite_render_without_panicking_or_hanging() {
+    let r = renderer(&one_room());
+    let mut f = Frame::new(64, 64);
+    let mut sem = vec![0; 64 * 64];
+    for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1.0e30, -1.0e30] {
+        for yaw in [0.0, std::f32::consts::FRAC_PI_2, 0.4, v] {
+            for pose in [Pose { x: v, y: 2.0, yaw }, Pose { x: 2.0, y: v, yaw }] {
+                for simd in backends() {
+                    let r = r.clone().with_simd(simd);
+                    r.render(pose, &mut f);
+                    r.render_semantic(pose, &mut sem);
+                    r.count_class(pose, CLASS_WALL);
+                }
+            }
+        }
+    }
+}

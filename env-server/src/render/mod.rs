@@ -4,10 +4,11 @@
 //! never pitches, so each image column is one 2-D ray through the floor plan. The ray collects
 //! the boxes it crosses until the first floor-to-ceiling box (a wall), which hides everything
 //! behind it: for views along an axis (every view of an episode) box by box, eight columns at a
-//! time (`quarter`), for other views by walking the scene's bucket grid (DDA). Each collected box covers one contiguous run of
-//! rows in the column (its front face, then its top or bottom face), which is depth-tested against
-//! a per-column row buffer that starts as floor and ceiling. Shading then fills each run of rows
-//! from its winner: a face-dependent light, distance falloff and a procedural surface pattern.
+//! time (`quarter`), for other views by walking the scene's bucket grid (DDA). Each collected
+//! box covers one contiguous run of rows in the column (its front face, then its top or bottom
+//! face), which is depth-tested against a per-column row buffer that starts as floor and
+//! ceiling. Shading then fills each run of rows from its winner: a face-dependent light,
+//! distance falloff and a procedural surface pattern.
 //!
 //! Speed comes from doing per column or per run whatever does not change per pixel, and from
 //! vector kernels (`lanes`: SSE2, or AVX2 when the CPU has it, and a portable fallback) for what

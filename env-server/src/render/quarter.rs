@@ -223,9 +223,8 @@ impl<L: Lanes> Frame<L> {
 
 impl Renderer {
     /// The box-major trace (see the module doc) into `s.crossings` (`CAP` slots per column, of
-    /// which `s.spans` tells the used ones), `s.spans` and `s.dirs`, if
-    /// `pose` looks along an axis; false (with nothing meaningful written) if the frame needs the
-    /// grid walk.
+    /// which `s.spans` tells the used ones), `s.spans` and `s.dirs`, if `pose` looks along an
+    /// axis; false (with nothing meaningful written) if the frame needs the grid walk.
     #[inline(always)]
     pub(super) fn trace_quarter<L: Lanes>(&self, l: L, pose: Pose, s: &mut Scratch) -> bool {
         let (fwd, right) = pose.axes();

@@ -22,6 +22,7 @@
 //! and only shades them again.
 
 mod lanes;
+mod line;
 mod quarter;
 mod shade;
 
@@ -32,6 +33,7 @@ pub use lanes::Simd;
 #[cfg(target_arch = "x86_64")]
 use lanes::{Avx2, Sse2};
 use lanes::{Lanes, Scalar};
+use line::Lined;
 
 use crate::category::{CLASS_CEILING, ClassId};
 use crate::house::{Material, Pattern};
@@ -202,15 +204,15 @@ struct Scratch {
     spans: Vec<(u32, u32)>,
     /// The winner of each row of the current column (`stride + PAD`: `run_ends` reads a whole
     /// vector past the last vector of rows).
-    key: Vec<u32>,
+    key: Lined<u32>,
     /// Bit `r` of each column's run ends: row `r` is the last of its run.
     ends: Vec<u64>,
     /// The room under each floor or ceiling row of the current column (`h + PAD`).
-    rooms: Vec<u32>,
+    rooms: Lined<u32>,
     /// The frame, column-major (`w * stride + PAD`): depth, and colour `0xCCBBGGRR` with the
     /// class in the top byte.
-    depth: Vec<f32>,
-    pix: Vec<u32>,
+    depth: Lined<f32>,
+    pix: Lined<u32>,
     /// Entries from one column to the next: the height rounded up to whole vectors of rows.
     stride: usize,
     /// The box-major trace's buffers.
@@ -367,18 +369,18 @@ pub struct Renderer {
     focal: f32,
     kernels: Kernels,
     /// Per column (`w + PAD`): the ray's right offset per unit of forward depth.
-    col_x: Vec<f32>,
+    col_x: Lined<f32>,
     /// Per row (`h + PAD`): the ray's downward slope per unit of forward depth, and its inverse.
-    row_y: Vec<f32>,
-    inv_row_y: Vec<f32>,
+    row_y: Lined<f32>,
+    inv_row_y: Lined<f32>,
     /// Per row (`h + PAD`): the depth of the floor (rows below the horizon) or the ceiling (above).
-    plane_depth: Vec<f32>,
+    plane_depth: Lined<f32>,
     /// Per row (`h + PAD`): the brightness (0..=255) of the floor or ceiling at `plane_depth`.
-    plane_bright: Vec<u32>,
+    plane_bright: Lined<u32>,
     /// Per row (`h + PAD`): floor or ceiling.
-    plane_key: Vec<u32>,
+    plane_key: Lined<u32>,
     /// Per row (`h + PAD`): the ceiling's pixel there.
-    ceiling_pix: Vec<u32>,
+    ceiling_pix: Lined<u32>,
     /// The boxes bucketed for the column rays.
     grid: Grid,
     /// The boxes' footprints and the column rays for the box-major trace of views along an axis.
@@ -457,10 +459,10 @@ fn room_rects(scene: &Scene) -> Vec<[i32; 4]> {
 }
 
 /// Extends a per-row table by `PAD` copies of its last entry.
-fn padded<T: Copy + Default>(mut v: Vec<T>) -> Vec<T> {
+fn padded<T: Copy + Default>(mut v: Vec<T>) -> Lined<T> {
     let last = v.last().copied().unwrap_or_default();
     v.extend(std::iter::repeat_n(last, PAD));
-    v
+    Lined::from_slice(&v)
 }
 
 impl Renderer {

@@ -43,11 +43,18 @@ fn level(f: f32) -> u16 {
     u16::from((f.clamp(0.0, 1.0) * 255.0) as u8) + 1
 }
 
-/// `level` per lane, for shades in 0..256 / 255 (where `level` clamps nothing that changes
-/// the truncated value: `f * 255` stays below 256).
+/// `level(base + k * step)` of the noise and plank shades (`NOISE`, `PLANK`) as
+/// `(k * a + b) >> s` for every `k` in 0..256: the same texels as the float steps
+/// (`integer_shades_are_the_float_shades` checks each), with a third of their latency.
+const NOISE_LEVEL: (u32, u32) = (737, 860_641);
+const NOISE_SHIFT: i32 = 12;
+const PLANK_LEVEL: (u32, u32) = (1147, 1_804_697);
+const PLANK_SHIFT: i32 = 13;
+
+/// The level of shade `k` (0..256 per lane) of `(a, b)` and shift `S` (see `NOISE_LEVEL`).
 #[inline(always)]
-fn level_lanes<L: Lanes>(l: L, f: L::F) -> L::I {
-    l.add_i(l.trunc(l.mul(f, l.splat(255.0))), l.splat_i(1))
+fn level_lanes<L: Lanes, const S: i32>(l: L, k: L::I, (a, b): (u32, u32)) -> L::I {
+    l.shr::<S>(l.add_i(l.mul_i(k, l.splat_i(a)), l.splat_i(b)))
 }
 
 /// `hash2` per lane.
@@ -73,14 +80,13 @@ fn texel<L: Lanes, const P: u8>(l: L, x: L::I, y: L::I) -> L::I {
         }
         3 => {
             let h = hash2_lanes(l, l.shr::<2>(x), l.shr::<2>(y));
-            level_lanes(l, l.add(l.splat(NOISE.0), l.mul(l.float(l.and(h, l.splat_i(0xff))), l.splat(NOISE.1))))
+            level_lanes::<L, NOISE_SHIFT>(l, l.and(h, l.splat_i(0xff)), NOISE_LEVEL)
         }
         _ => {
             let row = l.shr::<3>(y);
             let xo = l.add_i(x, l.and(hash2_lanes(l, row, l.splat_i(7)), l.splat_i(TEX as u32 - 1)));
             let h = hash2_lanes(l, row, l.shr::<5>(xo));
-            let shade =
-                level_lanes(l, l.add(l.splat(PLANK.0), l.mul(l.float(l.and(h, l.splat_i(0xff))), l.splat(PLANK.1))));
+            let shade = level_lanes::<L, PLANK_SHIFT>(l, l.and(h, l.splat_i(0xff)), PLANK_LEVEL);
             let edge = l.or(l.eq_i(l.and(y, l.splat_i(7)), zero), l.eq_i(l.and(xo, l.splat_i(31)), zero));
             l.select_i(edge, l.splat_i(u32::from(level(PLANK_EDGE))), shade)
         }
@@ -760,6 +766,17 @@ mod tests {
             [(1, computed::<L, 1>(l)), (2, computed::<L, 2>(l)), (3, computed::<L, 3>(l)), (4, computed::<L, 4>(l))];
         for (p, texels) in maps {
             assert_eq!(texels, tex.map(p)[..TEX * TEX], "pattern {p}");
+        }
+    }
+
+    #[test]
+    fn integer_shades_are_the_float_shades() {
+        let shades = [(NOISE, NOISE_LEVEL, NOISE_SHIFT), (PLANK, PLANK_LEVEL, PLANK_SHIFT)];
+        for ((base, step), (a, b), shift) in shades {
+            for k in 0..256u32 {
+                let float = level(base + k as f32 * step);
+                assert_eq!(u32::from(float), (k * a + b) >> shift, "shade {k} of base {base}");
+            }
         }
     }
 

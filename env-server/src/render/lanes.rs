@@ -108,6 +108,8 @@ pub(crate) trait Lanes: Copy {
     /// `table[idx]` per lane for indices below `table.len() - 1`; other indices read some entry
     /// of the table.
     fn gather16(self, table: &[u16], idx: Self::I) -> Self::I;
+    /// `table[idx & 7]` per lane: a lookup in a table small enough for a register.
+    fn table8(self, table: &[u32; 8], idx: Self::I) -> Self::I;
     /// `table[idx]` per lane for indices below `table.len() - 3`; other indices read some entry
     /// of the table.
     fn gather8(self, table: &[u8], idx: Self::I) -> Self::I;
@@ -261,6 +263,10 @@ impl Lanes for Scalar {
     #[inline(always)]
     fn mask_bits(self, m: [u32; 4]) -> u32 {
         (m[0] >> 31) | (m[1] >> 31) << 1 | (m[2] >> 31) << 2 | (m[3] >> 31) << 3
+    }
+    #[inline(always)]
+    fn table8(self, table: &[u32; 8], idx: [u32; 4]) -> [u32; 4] {
+        map!(idx, |i| table[i as usize & 7])
     }
     #[inline(always)]
     fn gather16(self, table: &[u16], idx: [u32; 4]) -> [u32; 4] {
@@ -440,6 +446,12 @@ mod x86 {
             unsafe { _mm_movemask_ps(_mm_castsi128_ps(m)) as u32 }
         }
         #[inline(always)]
+        fn table8(self, table: &[u32; 8], idx: __m128i) -> __m128i {
+            let mut i = [0u32; 4];
+            self.store_i(&mut i, idx);
+            self.load_i(&i.map(|i| table[i as usize & 7]))
+        }
+        #[inline(always)]
         fn gather16(self, table: &[u16], idx: __m128i) -> __m128i {
             let mut i = [0u32; 4];
             self.store_i(&mut i, idx);
@@ -611,6 +623,11 @@ mod x86 {
         #[inline(always)]
         fn mask_bits(self, m: __m256i) -> u32 {
             unsafe { _mm256_movemask_ps(_mm256_castsi256_ps(m)) as u32 }
+        }
+        #[inline(always)]
+        fn table8(self, table: &[u32; 8], idx: __m256i) -> __m256i {
+            // (`vpermd` reads the low three bits of each index)
+            unsafe { _mm256_permutevar8x32_epi32(_mm256_loadu_si256(table.as_ptr().cast()), idx) }
         }
         #[inline(always)]
         fn gather16(self, table: &[u16], idx: __m256i) -> __m256i {

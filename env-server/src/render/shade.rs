@@ -83,10 +83,14 @@ fn texel<L: Lanes, const P: u8>(l: L, x: L::I, y: L::I) -> L::I {
             level_lanes::<L, NOISE_SHIFT>(l, l.and(h, l.splat_i(0xff)), NOISE_LEVEL)
         }
         _ => {
+            // the plank rows' offsets and shades from tables (`PLANK_OFFSET`, `PLANK_SHADE`)
             let row = l.shr::<3>(y);
-            let xo = l.add_i(x, l.and(hash2_lanes(l, row, l.splat_i(7)), l.splat_i(TEX as u32 - 1)));
-            let h = hash2_lanes(l, row, l.shr::<5>(xo));
-            let shade = level_lanes::<L, PLANK_SHIFT>(l, l.and(h, l.splat_i(0xff)), PLANK_LEVEL);
+            let xo = l.add_i(x, l.table8(&PLANK_OFFSET, row));
+            let plank = l.shr::<5>(xo);
+            let odd = l.eq_i(l.and(plank, l.splat_i(1)), l.splat_i(1));
+            let [s0, s1, s2, s3] = PLANK_SHADE.each_ref().map(|t| l.table8(t, row));
+            let (low, high) = (l.select_i(odd, s1, s0), l.select_i(odd, s3, s2));
+            let shade = l.select_i(l.gt_i(plank, l.splat_i(1)), high, low);
             let edge = l.or(l.eq_i(l.and(y, l.splat_i(7)), zero), l.eq_i(l.and(xo, l.splat_i(31)), zero));
             l.select_i(edge, l.splat_i(u32::from(level(PLANK_EDGE))), shade)
         }
@@ -148,7 +152,34 @@ pub(super) fn textures() -> &'static Textures {
     TEXTURES.get_or_init(Textures::build)
 }
 
-fn hash2(a: i32, b: i32) -> u32 {
+/// Per plank row (`y / 8`): how far its joints are shifted along x (`Textures::build`).
+const PLANK_OFFSET: [u32; 8] = {
+    let mut t = [0; 8];
+    let mut row = 0;
+    while row < 8 {
+        t[row] = hash2(row as i32, 7) % TEX as u32;
+        row += 1;
+    }
+    t
+};
+
+/// Per plank (`(x + offset) / 32`, 0..4) and plank row: its shade's level (`PLANK_LEVEL`).
+const PLANK_SHADE: [[u32; 8]; 4] = {
+    let mut t = [[0; 8]; 4];
+    let mut plank = 0;
+    while plank < 4 {
+        let mut row = 0;
+        while row < 8 {
+            let k = hash2(row as i32, plank as i32) & 0xff;
+            t[plank][row] = (k * PLANK_LEVEL.0 + PLANK_LEVEL.1) >> PLANK_SHIFT;
+            row += 1;
+        }
+        plank += 1;
+    }
+    t
+};
+
+const fn hash2(a: i32, b: i32) -> u32 {
     let mut h = (a as u32).wrapping_mul(0x9E37_79B1) ^ (b as u32).wrapping_mul(0x85EB_CA77);
     h ^= h >> 15;
     h = h.wrapping_mul(0x2C1B_3C6D);

@@ -87,6 +87,10 @@ pub struct EnvBenchArgs {
     /// Training houses the workload cycles through.
     #[arg(long, default_value_t = 4, value_parser = crate::args::count::<u64>)]
     houses: u64,
+    /// Timed passes the frames and the steps are each split into; the median pass's rate is
+    /// reported (a moment in which the machine ran something else moves it less than the total).
+    #[arg(long, default_value_t = 8, value_parser = crate::args::count::<usize>)]
+    passes: usize,
 }
 
 /// Runs a benchmark.
@@ -106,6 +110,41 @@ fn bar(len: usize, what: &str) -> ProgressBar {
     }
     pb.set_message(what.to_string());
     pb
+}
+
+/// Runs `work(k)` for `k` in `0..n`, timed in `passes` consecutive passes (as even as `n`
+/// allows), and returns the median pass's rate per second; the passes' range goes to stderr
+/// under `what`.
+fn timed_passes(
+    n: usize,
+    passes: usize,
+    what: &str,
+    mut work: impl FnMut(usize) -> anyhow::Result<()>,
+) -> anyhow::Result<f64> {
+    let passes = passes.clamp(1, n.max(1));
+    let mut rates = Vec::with_capacity(passes);
+    for p in 0..passes {
+        let (a, b) = (n * p / passes, n * (p + 1) / passes);
+        let t = Instant::now();
+        for k in a..b {
+            work(k)?;
+        }
+        let secs = t.elapsed().as_secs_f64();
+        if b > a && secs > 0.0 {
+            rates.push((b - a) as f64 / secs);
+        }
+    }
+    rates.sort_by(f64::total_cmp);
+    let m = rates.len() / 2;
+    let median = match (rates.len() % 2, rates.get(m), m.checked_sub(1).and_then(|i| rates.get(i))) {
+        (1, Some(&mid), _) => mid,
+        (_, Some(&hi), Some(&lo)) => (lo + hi) / 2.0,
+        _ => return Ok(0.0),
+    };
+    if let (Some(lo), Some(hi)) = (rates.first(), rates.last()) {
+        eprintln!("{what}: {} passes, {lo:.0}..{hi:.0} per second, median {median:.0}", rates.len());
+    }
+    Ok(median)
 }
 
 /// Batch size of the transport workloads (the figure).
@@ -133,16 +172,15 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
     let mut frame = Frame::new(camera.width, camera.height);
     let mut checksum = 0u64;
     let pb = bar(args.frames, "frames (1 thread)");
-    let t = Instant::now();
-    for k in 0..args.frames {
+    let frames_per_sec = timed_passes(args.frames, args.passes, "frames_per_sec_per_core", |k| {
         let (h, pose) = poses[k % poses.len()];
         renderers[h].render(pose, &mut frame);
         checksum = checksum.wrapping_add(u64::from(frame.rgb[k % frame.rgb.len()]));
         if k % 1024 == 0 {
             pb.set_position(k as u64);
         }
-    }
-    let frames_per_sec = args.frames as f64 / t.elapsed().as_secs_f64();
+        Ok(())
+    })?;
     // the renderer's kernels (the figure depends on them: see README, Benchmarks)
     let simd = renderers.first().map_or(String::new(), |r| format!("{:?}", r.simd()).to_lowercase());
     pb.finish_and_clear();
@@ -155,8 +193,7 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
     }
     let mut views: [Frame; 4] = std::array::from_fn(|_| Frame::new(camera.width, camera.height));
     let pb = bar(args.steps, "env steps (1 thread)");
-    let t = Instant::now();
-    for k in 0..args.steps {
+    let steps_per_sec = timed_passes(args.steps, args.passes, "steps_per_sec_per_core", |k| {
         let env = &mut envs[k % worlds.len()];
         let action = Action::ALL[rng.random_range(0..6)];
         if env.step(action).done {
@@ -166,8 +203,8 @@ fn bench_env(args: EnvBenchArgs) -> anyhow::Result<()> {
         if k % 256 == 0 {
             pb.set_position(k as u64);
         }
-    }
-    let steps_per_sec = args.steps as f64 / t.elapsed().as_secs_f64();
+        Ok(())
+    })?;
     pb.finish_and_clear();
     eprintln!("steps_per_sec_per_core: {steps_per_sec:.0} (step + 4 cross-views)");
 

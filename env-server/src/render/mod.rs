@@ -1046,6 +1046,7 @@ fn row_mask<L: Lanes>(l: L, i: usize, a: usize, b: usize) -> L::I {
 #[inline(always)]
 fn depth_test<L: Lanes>(l: L, depth: &mut [f32], keys: &mut [u32], r0: usize, r1: usize, t: f32, key: u32) {
     let (tv, kv) = (l.splat(t), l.splat_i(key));
+    let (depth, keys) = (&mut depth[..r1 + L::N], &mut keys[..r1 + L::N]);
     let mut i = r0 / L::N * L::N;
     while i < r1 {
         let (d, k) = (&mut depth[i..i + L::N], &mut keys[i..i + L::N]);
@@ -1072,6 +1073,7 @@ fn plane_test<L: Lanes>(
     key: u32,
 ) {
     let (dzv, kv) = (l.splat(dz), l.splat_i(key));
+    let (depth, keys, inv_y) = (&mut depth[..r1 + L::N], &mut keys[..r1 + L::N], &inv_y[..r1 + L::N]);
     let mut i = r0 / L::N * L::N;
     while i < r1 {
         let (d, k) = (&mut depth[i..i + L::N], &mut keys[i..i + L::N]);

@@ -290,6 +290,7 @@ fn put<L: Lanes>(l: L, pix: &mut [u32], i: usize, v: L::I) {
 #[inline(always)]
 fn fill<L: Lanes>(l: L, pix: &mut [u32], a: usize, b: usize, p: u32) {
     let v = l.splat_i(p);
+    let pix = &mut pix[..b + L::N];
     let mut i = a;
     while i < b {
         put(l, pix, i, v);
@@ -593,6 +594,8 @@ impl Renderer {
             end: usize,
             pix: &mut [u32],
         ) {
+            // one bounds check for the run: the slices end a vector past its last row
+            let (row_y, pix) = (&row_y[..end + L::N], &mut pix[..end + L::N]);
             let mut i = r;
             while i < end {
                 let vk = l.sub(vk0, l.mul(l.load(&row_y[i..i + L::N]), dvk));
@@ -631,6 +634,8 @@ fn horizontal<L: Lanes>(
     pix: &mut [u32],
 ) {
     let colour = Colour::new(l, paint.rgb, class);
+    // one bounds check for the run: the slices end a vector past its last row
+    let (t, kb, pix) = (&t[..b + L::N], &kb[..b + L::N], &mut pix[..b + L::N]);
     let mut i = a;
     if paint.tex == 0 {
         while i < b {

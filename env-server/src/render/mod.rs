@@ -587,13 +587,26 @@ impl Renderer {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn render_avx2(&self, l: Avx2, pose: Pose, s: &mut Scratch, frame: &mut Frame) {
-        self.columns_any::<_, true>(l, pose, s);
+        if self.camera.height == 64 {
+            self.columns::<_, true, 64>(l, pose, s);
+        } else {
+            self.columns_avx2_any(l, pose, s);
+        }
         let (w, h) = (self.camera.width, self.camera.height);
         if (w, h) == (64, 64) && s.stride == 64 {
             shade::write_frame_avx2::<64, 64>(s, w, h, frame);
         } else {
             shade::write_frame_avx2::<0, 0>(s, w, h, frame);
         }
+    }
+
+    /// `columns` in colour for any height, out of line: `render_avx2` then holds one copy of
+    /// the column loop (for 64 rows), not two (24 KiB of code instead of 41).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline(never)]
+    fn columns_avx2_any(&self, l: Avx2, pose: Pose, s: &mut Scratch) {
+        self.columns::<_, true, 0>(l, pose, s);
     }
 
     /// Renders only the class ids of one view (`width * height` bytes, row-major).

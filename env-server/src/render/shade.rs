@@ -88,7 +88,15 @@ fn texel<L: Lanes, const P: u8>(l: L, x: L::I, y: L::I) -> L::I {
             let xo = l.add_i(x, l.table8(&PLANK_OFFSET, row));
             let plank = l.shr::<5>(xo);
             let odd = l.eq_i(l.and(plank, l.splat_i(1)), l.splat_i(1));
-            let [s0, s1, s2, s3] = PLANK_SHADE.each_ref().map(|t| l.table8(t, row));
+            // (no `array::map`: its closure does not inherit the caller's target features, and
+            // where the inliner leaves it out of line every vector operation in it is a call,
+            // which costs a quarter of the frame rate)
+            let [s0, s1, s2, s3] = [
+                l.table8(&PLANK_SHADE[0], row),
+                l.table8(&PLANK_SHADE[1], row),
+                l.table8(&PLANK_SHADE[2], row),
+                l.table8(&PLANK_SHADE[3], row),
+            ];
             let (low, high) = (l.select_i(odd, s1, s0), l.select_i(odd, s3, s2));
             let shade = l.select_i(l.gt_i(plank, l.splat_i(1)), high, low);
             let edge = l.or(l.eq_i(l.and(y, l.splat_i(7)), zero), l.eq_i(l.and(xo, l.splat_i(31)), zero));

@@ -84,6 +84,26 @@ pub(crate) trait Lanes: Copy {
     /// `m ? a : b` per lane.
     fn select(self, m: Self::I, a: Self::F, b: Self::F) -> Self::F;
     fn select_i(self, m: Self::I, a: Self::I, b: Self::I) -> Self::I;
+    /// `if a < b { a } else { b }` per lane (`b` where either is NaN).
+    #[inline(always)]
+    fn min(self, a: Self::F, b: Self::F) -> Self::F {
+        self.select(self.lt(a, b), a, b)
+    }
+    /// `if a < b { b } else { a }` per lane (`a` where either is NaN).
+    #[inline(always)]
+    fn max(self, a: Self::F, b: Self::F) -> Self::F {
+        self.select(self.lt(a, b), b, a)
+    }
+    /// Signed minimum per lane.
+    #[inline(always)]
+    fn min_i(self, a: Self::I, b: Self::I) -> Self::I {
+        self.select_i(self.gt_i(a, b), b, a)
+    }
+    /// Signed maximum per lane.
+    #[inline(always)]
+    fn max_i(self, a: Self::I, b: Self::I) -> Self::I {
+        self.select_i(self.gt_i(a, b), a, b)
+    }
     /// The bits of each float.
     fn bits(self, a: Self::F) -> Self::I;
     /// Truncation towards zero, for values that fit an `i32`.

@@ -182,27 +182,29 @@ impl<L: Lanes> Frame<L> {
         } else {
             (0.0, [one, one])
         };
-        let (f, half) = (l.splat(self.focal), l.splat(self.half));
-        let v = |num: f32, den: L::F| l.add(l.mul(l.div(l.splat(num), den), f), half);
         [
-            self.ceil(l, v(dz, near_far[0])),
-            self.floor(l, v(dz, near_far[1])),
-            self.ceil(l, v(eye - z[1], t_in)),
-            self.floor(l, v(eye - z[0], t_in)),
+            self.ceil(l, self.row(l, dz, near_far[0])),
+            self.floor(l, self.row(l, dz, near_far[1])),
+            self.ceil(l, self.row(l, eye - z[1], t_in)),
+            self.floor(l, self.row(l, eye - z[0], t_in)),
         ]
+    }
+
+    /// The row (unrounded) of slope `num / den` per lane, as `row_bounds` computes it.
+    #[inline(always)]
+    fn row(&self, l: L, num: f32, den: L::F) -> L::F {
+        l.add(l.mul(l.div(l.splat(num), den), l.splat(self.focal)), l.splat(self.half))
     }
 
     /// `clamp_rows` per lane (`front`: where the entry lies beyond `NEAR`).
     #[inline(always)]
     fn clamp(&self, l: L, [lo, hi, front_lo, front_hi]: [L::I; 4], plane: bool, front: L::I) -> [L::I; 4] {
-        let max = |a, b| l.select_i(l.gt_i(a, b), a, b);
-        let min = |a, b| l.select_i(l.gt_i(a, b), b, a);
         let (zero, one, last) = (l.splat_i(0), l.splat_i(1), l.splat_i(self.last));
-        let (p0, p_last) = (max(lo, zero), min(hi, last));
+        let (p0, p_last) = (l.max_i(lo, zero), l.min_i(hi, last));
         let shown = l.and(l.splat_i(if plane { u32::MAX } else { 0 }), l.gt_i(l.add_i(p_last, one), p0));
-        let f1 = max(l.add_i(min(front_hi, last), one), zero);
+        let f1 = l.max_i(l.add_i(l.min_i(front_hi, last), one), zero);
         // (the front rows start at most at `u16::MAX`: beyond the image they are empty anyway)
-        let f0 = min(max(front_lo, zero), l.splat_i(u32::from(u16::MAX)));
+        let f0 = l.min_i(l.max_i(front_lo, zero), l.splat_i(u32::from(u16::MAX)));
         [l.and(shown, p0), l.and(shown, l.add_i(p_last, one)), l.and(front, f0), l.and(front, f1)]
     }
 
@@ -354,26 +356,25 @@ impl Renderer {
         let (f, mid) = (l.splat(self.focal), l.splat(w / 2.0 - 0.5));
         let (one, zmin, near) = (l.splat(1.0), l.splat(1.0e-3), l.splat(NEAR));
         let (first, last) = (l.splat(0.0), l.splat(w - 1.0));
-        let min = |x, y| l.select(l.lt(x, y), x, y);
-        let max = |x, y| l.select(l.lt(x, y), y, x);
         let mut i = 0;
         while i + L::N <= padded {
-            let load = |k: usize| l.load(&foot.fp[k][i..i + L::N]);
-            let (z0, z1) = (l.mul(l.sub(load(a), pa), fa), l.mul(l.sub(load(a + 2), pa), fa));
-            let (s0, s1) = (l.mul(l.sub(load(b), pb), rb), l.mul(l.sub(load(b + 2), pb), rb));
-            let (za, zb) = (min(z0, z1), max(z0, z1));
-            let (sa, sb) = (min(s0, s1), max(s0, s1));
-            let (izl, izb) = (l.div(one, max(za, zmin)), l.div(one, zb));
-            let kmin = min(l.mul(sa, izl), l.mul(sa, izb));
-            let kmax = max(l.mul(sb, izl), l.mul(sb, izb));
+            let (fa0, fa1) = (&foot.fp[a][i..i + L::N], &foot.fp[a + 2][i..i + L::N]);
+            let (fb0, fb1) = (&foot.fp[b][i..i + L::N], &foot.fp[b + 2][i..i + L::N]);
+            let (z0, z1) = (l.mul(l.sub(l.load(fa0), pa), fa), l.mul(l.sub(l.load(fa1), pa), fa));
+            let (s0, s1) = (l.mul(l.sub(l.load(fb0), pb), rb), l.mul(l.sub(l.load(fb1), pb), rb));
+            let (za, zb) = (l.min(z0, z1), l.max(z0, z1));
+            let (sa, sb) = (l.min(s0, s1), l.max(s0, s1));
+            let (izl, izb) = (l.div(one, l.max(za, zmin)), l.div(one, zb));
+            let kmin = l.min(l.mul(sa, izl), l.mul(sa, izb));
+            let kmax = l.max(l.mul(sb, izl), l.mul(sb, izb));
             // a column of margin on each side covers the rounding of these slopes
             let c0 = l.sub(l.add(l.mul(kmin, f), mid), one);
             let c1 = l.add(l.add(l.mul(kmax, f), mid), one);
             // in front, and overlapping the image (false for NaN: the padding)
             let inside = l.and(l.and(l.lt(near, zb), l.lt(c0, l.add(last, one))), l.lt(first, l.add(c1, one)));
             let mut bits = l.mask_bits(inside);
-            l.store_i(&mut q.lo[i..i + L::N], l.trunc(max(c0, first)));
-            l.store_i(&mut q.hi[i..i + L::N], l.trunc(min(c1, last)));
+            l.store_i(&mut q.lo[i..i + L::N], l.trunc(l.max(c0, first)));
+            l.store_i(&mut q.hi[i..i + L::N], l.trunc(l.min(c1, last)));
             while bits != 0 {
                 let k = i + bits.trailing_zeros() as usize;
                 bits &= bits - 1;

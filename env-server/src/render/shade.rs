@@ -478,9 +478,8 @@ impl Renderer {
                 fill(l, pix, r, end, u32::from(CLASS_FLOOR) << 24);
             } else {
                 let paint = self.floor_paint.get(room).copied().unwrap_or(Paint::BLACK);
-                let bright = |_: L::F, kb: &[u32]| l.load_i(kb);
                 let (t, kb) = (&self.plane_depth[..], &self.plane_bright[..]);
-                horizontal(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, bright, r, end, pix);
+                horizontal::<L, false>(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, 0.0, r, end, pix);
             }
             return;
         }
@@ -529,9 +528,8 @@ impl Renderer {
                 fill(l, pix, a, b, u32::from(CLASS_FLOOR) << 24);
             } else {
                 let paint = self.floor_paint.get(room as usize).copied().unwrap_or(Paint::BLACK);
-                let bright = |_: L::F, kb: &[u32]| l.load_i(kb);
                 let (t, kb) = (&self.plane_depth[..], &self.plane_bright[..]);
-                horizontal(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, bright, a, b, pix);
+                horizontal::<L, false>(l, pose, dir, tex, paint, CLASS_FLOOR, t, kb, 0.0, a, b, pix);
             }
             a = b;
         }
@@ -572,10 +570,9 @@ impl Renderer {
             b.paint
         };
         if face == FACE_TOP || face == FACE_BOTTOM {
-            let light = l.splat(if face == FACE_TOP { 1.0 } else { 0.55 });
-            let (one, falloff, scale) = (l.splat(1.0), l.splat(FALLOFF), l.splat(256.0));
-            let bright = |t: L::F, _: &[u32]| l.trunc(l.mul(l.div(light, l.add(one, l.mul(falloff, t))), scale));
-            return horizontal(l, pose, dir, tex, paint, class, depth, &self.plane_bright, bright, r, end, pix);
+            let light = if face == FACE_TOP { 1.0 } else { 0.55 };
+            let kb = &self.plane_bright[..];
+            return horizontal::<L, true>(l, pose, dir, tex, paint, class, depth, kb, light, r, end, pix);
         }
         // a vertical face: one depth and one u for the whole run
         let (u, light) = if face == FACE_X { (py, 0.86) } else { (px, 0.72) };
@@ -623,11 +620,25 @@ impl Renderer {
     }
 }
 
+/// The brightness (1/256 units) of rows of a horizontal surface at depths `t`: a box face's, lit
+/// `light` (`FACE`), or the floor's from its table `kb`. (A function, not a closure: a closure
+/// does not inherit the AVX2 target feature, and left out of line its vector operations would be
+/// calls.)
+#[inline(always)]
+fn bright<L: Lanes, const FACE: bool>(l: L, t: L::F, kb: &[u32], light: f32) -> L::I {
+    if FACE {
+        let (one, falloff, scale) = (l.splat(1.0), l.splat(FALLOFF), l.splat(256.0));
+        l.trunc(l.mul(l.div(l.splat(light), l.add(one, l.mul(falloff, t))), scale))
+    } else {
+        l.load_i(kb)
+    }
+}
+
 /// Rows `a..b` of a horizontal surface (floor, or a box's top or bottom) at depths `t[a..b]`, lit
-/// `bright(t, kb[a..b])`.
+/// as `bright` says (`kb[a..b]` for the floor, `light` for a box face).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn horizontal<L: Lanes>(
+fn horizontal<L: Lanes, const FACE: bool>(
     l: L,
     pose: Pose,
     dir: [f32; 2],
@@ -636,7 +647,7 @@ fn horizontal<L: Lanes>(
     class: ClassId,
     t: &[f32],
     kb: &[u32],
-    bright: impl Fn(L::F, &[u32]) -> L::I,
+    light: f32,
     a: usize,
     b: usize,
     pix: &mut [u32],
@@ -647,7 +658,7 @@ fn horizontal<L: Lanes>(
     let mut i = a;
     if paint.tex == 0 {
         while i < b {
-            let k = bright(l.load(&t[i..i + L::N]), &kb[i..i + L::N]);
+            let k = bright::<L, FACE>(l, l.load(&t[i..i + L::N]), &kb[i..i + L::N], light);
             put(l, pix, i, colour.at(l, k));
             i += L::N;
         }
@@ -658,14 +669,14 @@ fn horizontal<L: Lanes>(
     let map = tex.map(paint.tex);
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn run<L: Lanes, const P: u8>(
+    fn run<L: Lanes, const FACE: bool, const P: u8>(
         l: L,
         map: &[u16],
         [ax, bx, ay, by]: [L::F; 4],
         colour: Colour<L>,
         t: &[f32],
         kb: &[u32],
-        bright: &impl Fn(L::F, &[u32]) -> L::I,
+        light: f32,
         a: usize,
         b: usize,
         pix: &mut [u32],
@@ -674,18 +685,18 @@ fn horizontal<L: Lanes>(
         while i < b {
             let tv = l.load(&t[i..i + L::N]);
             let texels = lookup::<L, P>(l, map, l.add(ax, l.mul(tv, bx)), l.add(ay, l.mul(tv, by)));
-            let k = l.shr::<8>(l.mul16(bright(tv, &kb[i..i + L::N]), texels));
+            let k = l.shr::<8>(l.mul16(bright::<L, FACE>(l, tv, &kb[i..i + L::N], light), texels));
             put(l, pix, i, colour.at(l, k));
             i += L::N;
         }
     }
     let c = [ax, bx, ay, by];
     match paint.tex {
-        1 => run::<L, 1>(l, map, c, colour, t, kb, &bright, a, b, pix),
-        2 => run::<L, 2>(l, map, c, colour, t, kb, &bright, a, b, pix),
-        3 => run::<L, 3>(l, map, c, colour, t, kb, &bright, a, b, pix),
-        4 => run::<L, 4>(l, map, c, colour, t, kb, &bright, a, b, pix),
-        _ => run::<L, 0>(l, map, c, colour, t, kb, &bright, a, b, pix),
+        1 => run::<L, FACE, 1>(l, map, c, colour, t, kb, light, a, b, pix),
+        2 => run::<L, FACE, 2>(l, map, c, colour, t, kb, light, a, b, pix),
+        3 => run::<L, FACE, 3>(l, map, c, colour, t, kb, light, a, b, pix),
+        4 => run::<L, FACE, 4>(l, map, c, colour, t, kb, light, a, b, pix),
+        _ => run::<L, FACE, 0>(l, map, c, colour, t, kb, light, a, b, pix),
     }
 }
 
@@ -741,6 +752,7 @@ pub(super) fn write_frame_avx2<const W: usize, const H: usize>(s: &Scratch, w: u
             // of rows rb..rb + 8 of the row-major frame (`r * w + c < n`; 3 bytes a pixel in `rgb`);
             // all loads and stores are unaligned.
             unsafe {
+                // (closures here inherit this function's AVX2; those outside it do not)
                 let col = |j: usize| (cb + j) * stride + rb;
                 let depth = transpose8(std::array::from_fn(|j| _mm256_loadu_ps(depth_in.add(col(j)))));
                 let pix = transpose8(std::array::from_fn(|j| _mm256_loadu_ps(pix_in.add(col(j)).cast())));

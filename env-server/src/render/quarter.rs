@@ -164,8 +164,8 @@ impl<L: Lanes> Frame<L> {
         let (txn, txf, tyn, tyf) = if self.a == 0 { (an, af, bn, bf) } else { (bn, bf, an, af) };
         let x_face = l.lt(tyn, txn);
         let t_in = l.select(x_face, txn, tyn);
-        let t_near = l.select(l.lt(self.near, t_in), t_in, self.near);
-        let t_out = l.select(l.lt(tyf, txf), tyf, txf);
+        let t_near = l.max(self.near, t_in);
+        let t_out = l.min(tyf, txf);
         Hit { t_in, t_out, t_near, hit: l.lt(t_near, t_out), x_face }
     }
 

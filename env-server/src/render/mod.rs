@@ -744,8 +744,9 @@ impl Renderer {
         }
     }
 
-    /// Records each box every column ray crosses in front of the first full-height box, sorted
-    /// by entry depth (into `s.crossings`, `s.spans`): box by box for views along an axis (see
+    /// Records each box every column ray crosses in front of the first full-height box, in box
+    /// order (into `s.crossings`, `s.spans`; the depth test then lets the lowest box index win
+    /// a tie, and needs no sort by depth): box by box for views along an axis (see
     /// `quarter`), else by walking the bucket grid along each ray.
     #[inline(always)]
     fn trace(&self, pose: Pose, s: &mut Scratch) {
@@ -884,6 +885,17 @@ impl Renderer {
             }
             let n = xs.partition_point(|x| x.t_in <= t_wall);
             crossings.truncate(start + n);
+            // in box order, as the box-major trace leaves them
+            let xs = &mut crossings[start..];
+            for i in 1..xs.len() {
+                let x = xs[i];
+                let mut j = i;
+                while j > 0 && xs[j - 1].index > x.index {
+                    xs[j] = xs[j - 1];
+                    j -= 1;
+                }
+                xs[j] = x;
+            }
             for x in &mut crossings[start..] {
                 x.rows = self.crossing_rows(x);
             }

@@ -12,8 +12,8 @@
 //! faces cover (`Crossing::rows`), and each column's crossings stay in `CAP` slots of their own.
 //!
 //! The crossings are those the grid walk finds: every box whose slab the ray crosses beyond
-//! `NEAR` with an entry no deeper than the nearest full-height entry beyond `NEAR`, sorted by
-//! entry depth and then box index, with the same depths bit for bit (the same operations in the
+//! `NEAR` with an entry no deeper than the nearest full-height entry beyond `NEAR`, in box order
+//! (the order they are found in here: no sort), with the same depths bit for bit (the same operations in the
 //! same order). Only boxes entered at exactly the wall's depth differ: the walk keeps those it
 //! happened to visit before the wall, this trace keeps them all, and the depth test lets the
 //! lowest index win as before. A frame whose crossings would not fit `CAP` per column, or whose
@@ -322,17 +322,6 @@ impl Renderer {
         }
         for (c, &n) in q.count.iter().enumerate() {
             let start = c * CAP;
-            let xs = &mut crossings[start..start + n as usize];
-            // appended in box order: a stable sort by entry depth orders by (depth, index)
-            for i in 1..xs.len() {
-                let x = xs[i];
-                let mut j = i;
-                while j > 0 && xs[j - 1].t_in > x.t_in {
-                    xs[j] = xs[j - 1];
-                    j -= 1;
-                }
-                xs[j] = x;
-            }
             spans.push((start as u32, (start + n as usize) as u32));
         }
         true

@@ -531,9 +531,16 @@ fn the_box_major_trace_finds_the_grid_walks_crossings() {
                     assert_eq!(dirs, s.dirs, "{pose:?}");
                     for c in 0..cam.width {
                         let key = |q: &Crossing| (q.index, q.face, q.t_in.to_bits(), q.t_out.to_bits(), q.rows);
-                        let ours: Vec<_> = xs[spans[c].0 as usize..spans[c].1 as usize].iter().map(key).collect();
-                        let walk: Vec<_> =
-                            s.crossings[s.spans[c].0 as usize..s.spans[c].1 as usize].iter().map(key).collect();
+                        // both in box order; compared sorted by entry depth, so that the wall
+                        // (the deepest) comes last
+                        let by_depth = |v: &[Crossing]| {
+                            assert!(v.windows(2).all(|p| p[0].index < p[1].index), "{pose:?} column {c}");
+                            let mut v: Vec<_> = v.iter().map(key).collect();
+                            v.sort_by(|p, q| f32::from_bits(p.2).total_cmp(&f32::from_bits(q.2)).then(p.0.cmp(&q.0)));
+                            v
+                        };
+                        let ours = by_depth(&xs[spans[c].0 as usize..spans[c].1 as usize]);
+                        let walk = by_depth(&s.crossings[s.spans[c].0 as usize..s.spans[c].1 as usize]);
                         // the same crossings in front of the nearest wall; at its depth, the walk
                         // keeps the boxes it happened to visit before the wall, this trace all
                         let wall = |v: &[(u32, u32, u32, u32, [u32; 2])]| v.last().map(|x| f32::from_bits(x.2));

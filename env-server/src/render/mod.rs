@@ -192,7 +192,7 @@ struct Crossing {
 
 #[derive(Default)]
 struct Scratch {
-    /// Every column's crossings, column after column (after the grid walk) or in `CAP` slots
+    /// Every column's crossings, column after column (after the grid walk) or in a fixed number of slots
     /// per column (after the box-major trace); `spans` says where.
     crossings: Vec<Crossing>,
     /// Per box: the column in which it was last collected, so that a box bucketed in many cells

@@ -26,6 +26,10 @@ use crate::scene::Scene;
 /// Crossings a column can hold in the box-major trace.
 const CAP: usize = 24;
 
+/// Slots per column: `CAP`, and one that every lane of a vector writes into once its column is
+/// full (see the append in `trace_quarter`).
+const SLOTS: usize = CAP + 1;
+
 /// Boxes batched per culling step (the widest lanes).
 const BATCH: usize = 8;
 
@@ -106,7 +110,8 @@ pub(super) struct QuarterScratch {
     hi: Vec<u32>,
     /// The boxes in view: index, first and last column.
     seen: Vec<(u32, u32, u32)>,
-    /// How many crossings each column holds (in `CAP` slots of `Scratch::crossings`).
+    /// How many crossings each column holds (in `SLOTS` slots of `Scratch::crossings`), for
+    /// whole vectors of columns.
     count: Vec<u32>,
 }
 
@@ -224,7 +229,7 @@ impl<L: Lanes> Frame<L> {
 }
 
 impl Renderer {
-    /// The box-major trace (see the module doc) into `s.crossings` (`CAP` slots per column, of
+    /// The box-major trace (see the module doc) into `s.crossings` (`SLOTS` per column, of
     /// which `s.spans` tells the used ones), `s.spans` and `s.dirs`, if `pose` looks along an
     /// axis; false (with nothing meaningful written) if the frame needs the grid walk.
     #[inline(always)]
@@ -239,15 +244,17 @@ impl Renderer {
         let w = self.camera.width;
         let nv = w.div_ceil(L::N);
         let Scratch { crossings, dirs, spans, quarter: q, .. } = s;
-        // `CAP` slots per column, in place: the spans point into them
-        crossings.resize(w * CAP, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 2] });
+        // `SLOTS` per column of whole vectors, in place: the spans point into them
+        crossings.resize(nv * L::N * SLOTS, Crossing { index: 0, t_in: 0.0, t_out: 0.0, face: 0, rows: [0; 2] });
         spans.clear();
         dirs.clear();
         dirs.extend_from_slice(&view.dirs);
         q.wall.clear();
         q.wall.resize(nv * L::N, super::FAR);
         q.count.clear();
-        q.count.resize(w, 0);
+        q.count.resize(nv * L::N, 0);
+        // the lanes of vector `v` that are columns of the image
+        let valid = |v: usize| if (v + 1) * L::N <= w { u32::MAX } else { (1u32 << (w - v * L::N)) - 1 };
 
         let foot = &self.foot;
         let p = [pose.x, pose.y];
@@ -281,7 +288,7 @@ impl Renderer {
                 let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, slab, v, &view.inv);
                 let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
                 // in front of the wall: `t_in <= wall`
-                let mut bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
+                let bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
                 if bits == 0 {
                     continue;
                 }
@@ -297,31 +304,31 @@ impl Renderer {
                 l.store_i(&mut faces[..L::N], l.select_i(x_face, l.splat_i(FACE_X), l.splat_i(FACE_Y)));
                 l.store_i(&mut planes[..L::N], l.or(p0, l.shl::<16>(p1)));
                 l.store_i(&mut fronts[..L::N], l.or(f0, l.shl::<16>(f1)));
-                while bits != 0 {
-                    let lane = bits.trailing_zeros() as usize & 7;
-                    bits &= bits - 1;
-                    let c = v * L::N + lane;
-                    let (Some(n), true) = (q.count.get_mut(c), c < w) else { continue };
-                    if *n as usize >= CAP {
-                        overflow = true;
-                        continue;
-                    }
-                    crossings[c * CAP + *n as usize] = Crossing {
+                // every lane into its column's next slot, but only a hit advances the count: no
+                // branch per crossing (a slot past `CAP` takes the rest, and flags an overflow)
+                let bits = bits & valid(v);
+                let counts = &mut q.count[v * L::N..(v + 1) * L::N];
+                let slots = &mut crossings[v * L::N * SLOTS..(v + 1) * L::N * SLOTS];
+                for lane in 0..L::N {
+                    let n = counts[lane].min(CAP as u32);
+                    slots[lane * SLOTS + n as usize] = Crossing {
                         index: i,
                         t_in: ti[lane],
                         t_out: to[lane],
                         face: faces[lane],
                         rows: [planes[lane], fronts[lane]],
                     };
-                    *n += 1;
+                    let n = n + (bits >> lane & 1);
+                    overflow |= n > CAP as u32;
+                    counts[lane] = n;
                 }
             }
         }
         if overflow {
             return false;
         }
-        for (c, &n) in q.count.iter().enumerate() {
-            let start = c * CAP;
+        for (c, &n) in q.count[..w].iter().enumerate() {
+            let start = c * SLOTS;
             spans.push((start as u32, (start + n as usize) as u32));
         }
         true

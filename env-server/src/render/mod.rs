@@ -192,8 +192,8 @@ struct Crossing {
 
 #[derive(Default)]
 struct Scratch {
-    /// Every column's crossings, column after column (after the grid walk) or in a fixed number of slots
-    /// per column (after the box-major trace); `spans` says where.
+    /// Every column's crossings, column after column (after the grid walk) or in a fixed number
+    /// of slots per column (after the box-major trace); `spans` says where.
     crossings: Vec<Crossing>,
     /// Per box: the column in which it was last collected, so that a box bucketed in many cells
     /// is tested once per column.
@@ -885,17 +885,8 @@ impl Renderer {
             }
             let n = xs.partition_point(|x| x.t_in <= t_wall);
             crossings.truncate(start + n);
-            // in box order, as the box-major trace leaves them
-            let xs = &mut crossings[start..];
-            for i in 1..xs.len() {
-                let x = xs[i];
-                let mut j = i;
-                while j > 0 && xs[j - 1].index > x.index {
-                    xs[j] = xs[j - 1];
-                    j -= 1;
-                }
-                xs[j] = x;
-            }
+            // in box order, as the box-major trace leaves them (each box is here once)
+            crossings[start..].sort_unstable_by_key(|x| x.index);
             for x in &mut crossings[start..] {
                 x.rows = self.crossing_rows(x);
             }

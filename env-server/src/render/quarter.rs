@@ -13,10 +13,10 @@
 //!
 //! The crossings are those the grid walk finds: every box whose slab the ray crosses beyond
 //! `NEAR` with an entry no deeper than the nearest full-height entry beyond `NEAR`, in box order
-//! (the order they are found in here: no sort), with the same depths bit for bit (the same operations in the
-//! same order). Only boxes entered at exactly the wall's depth differ: the walk keeps those it
-//! happened to visit before the wall, this trace keeps them all, and the depth test lets the
-//! lowest index win as before. A frame whose crossings would not fit `CAP` per column, or whose
+//! (the order this trace finds them in, so no sort), with the same depths bit for bit (the same
+//! operations in the same order). Only boxes entered at exactly the wall's depth differ: the walk
+//! keeps those it happened to visit before the wall, this trace keeps them all, and the depth test
+//! lets the lowest index win. A frame whose crossings would not fit `CAP` per column, or whose
 //! rays have no lateral component (the middle column of an odd width), takes the walk.
 
 use super::lanes::Lanes;

@@ -745,8 +745,9 @@ pub(super) fn write_frame_avx2<const W: usize, const H: usize>(s: &Scratch, w: u
     let dwords = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
     let (depth_in, pix_in) = (s.depth.as_ptr(), s.pix.as_ptr());
     let (depth_out, rgb_out, sem_out) = (frame.depth.as_mut_ptr(), frame.rgb.as_mut_ptr(), frame.semantic.as_mut_ptr());
-    for cb in (0..wb).step_by(8) {
-        for rb in (0..hb).step_by(8) {
+    // block row by block row: each row of the frame is written in one go
+    for rb in (0..hb).step_by(8) {
+        for cb in (0..wb).step_by(8) {
             // SAFETY: a block reads rows rb..rb + 8 <= h of columns cb..cb + 8 <= w of the
             // column-major scratch (`c * stride + r < w * stride`, checked above) and writes columns cb..cb + 8
             // of rows rb..rb + 8 of the row-major frame (`r * w + c < n`; 3 bytes a pixel in `rgb`);

@@ -90,6 +90,49 @@ fn depth_matches_the_analytic_hit_of_the_centre_rays() {
     }
 }
 
+/// Two boxes whose tops lie in one plane and overlap: where both tops are the nearest surface
+/// the depth test ties, and the lower box index wins, in views along an axis (the box-major
+/// trace) and off them (the grid walk) alike, though the other box is entered nearer.
+#[test]
+fn a_tie_at_a_row_goes_to_the_lower_box_index() {
+    let mut house = one_room();
+    let low = |category, x: f32, color| Object {
+        category,
+        position: [x, 2.0],
+        size: [1.0, 1.0, 0.6],
+        color,
+        ..house.objects[0].clone()
+    };
+    // the nightstand (listed first: the lower index) starts 0.3 m behind the dresser
+    house.objects = vec![low(Category::Nightstand, 3.3, [40, 90, 160]), low(Category::Dresser, 3.0, [100, 60, 40])];
+    let (first, second) = (Category::Nightstand.class_id(), Category::Dresser.class_id());
+    let r = renderer(&house);
+    let foc = Camera::default().focal();
+    for yaw in [0.0, 0.002] {
+        let mut f = Frame::new(64, 64);
+        r.render(Pose { x: 1.0, y: 2.0, yaw }, &mut f);
+        let (mut tied, mut alone) = (0, 0);
+        for row in 32..64 {
+            let p = row * 64 + 32;
+            let (t, y) = (f.depth[p], (row as f32 + 0.5 - 32.0) / foc);
+            // the pixels on the tops' plane: both tops over x in (2.8, 3.5), the dresser's alone
+            // over (2.5, 2.8)
+            let (x, z) = (1.0 + t, 0.9 - y * t);
+            if (z - 0.6).abs() > 1e-3 {
+                continue;
+            }
+            if x > 2.85 && x < 3.45 {
+                assert_eq!(f.semantic[p], first, "yaw {yaw} row {row} at x {x}");
+                tied += 1;
+            } else if x > 2.55 && x < 2.75 {
+                assert_eq!(f.semantic[p], second, "yaw {yaw} row {row} at x {x}");
+                alone += 1;
+            }
+        }
+        assert!(tied > 0 && alone > 0, "yaw {yaw}: {tied} tied rows, {alone} of the dresser alone");
+    }
+}
+
 #[test]
 fn top_faces_are_seen_from_above_and_counts_agree_with_the_image() {
     let mut house = one_room();

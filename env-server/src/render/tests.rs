@@ -626,6 +626,46 @@ fn views_off_the_axes_and_odd_widths_take_the_grid_walk() {
     assert!(!odd.trace_quarter(Scalar, along, &mut s));
 }
 
+/// A column that crosses more boxes than the box-major trace has slots for sends the frame to
+/// the grid walk, in every backend, and it still renders what a per-pixel ray caster sees.
+#[test]
+fn a_column_with_more_crossings_than_slots_takes_the_grid_walk() {
+    let mut house = one_room();
+    // 30 thin boards in a row across the view, 8 cm apart, each taller than the one before
+    house.objects = (0..30)
+        .map(|k| Object {
+            id: k,
+            position: [1.2 + 0.08 * k as f32, 2.0],
+            size: [0.02, 0.6, 0.1 + 0.02 * k as f32],
+            ..house.objects[0].clone()
+        })
+        .collect();
+    let pose = Pose { x: 1.0, y: 2.0, yaw: 0.0 };
+    let mut frames = Vec::new();
+    for simd in backends() {
+        let r = renderer(&house).with_simd(simd);
+        let mut s = Scratch::default();
+        s.fit(64, 64, r.boxes.len());
+        let quarter = match r.kernels {
+            Kernels::Scalar(l) => r.trace_quarter(l, pose, &mut s),
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Sse2(l) => r.trace_quarter(l, pose, &mut s),
+            // SAFETY: the token proves that this CPU has AVX2
+            #[cfg(target_arch = "x86_64")]
+            Kernels::Avx2(l) => unsafe { quarter_avx2(&r, l, pose, &mut s) },
+        };
+        assert!(!quarter, "{simd:?}: the middle columns cross all 30 boards");
+        let mut f = Frame::new(64, 64);
+        r.render(pose, &mut f);
+        frames.push(f);
+    }
+    assert!(frames.windows(2).all(|p| p[0] == p[1]), "the backends disagree");
+    let (_, class) = reference(&Scene::new(&house), &Camera::default(), pose);
+    let differ = frames[0].semantic.iter().zip(&class).filter(|(a, b)| a != b).count();
+    assert!(differ * 100 <= class.len(), "{differ} pixels differ in class from the ray caster");
+    assert!(frames[0].semantic.contains(&Category::Dresser.class_id()));
+}
+
 /// (A ray from a pose at infinity used to walk the grid for billions of steps per column.)
 #[test]
 fn poses_that_are_not_finite_render_without_panicking_or_hanging() {

@@ -560,15 +560,7 @@ fn the_box_major_trace_finds_the_grid_walks_crossings() {
                         3 => (pose.y, pose.yaw) = (world.scene().depth + 2.0, -std::f32::consts::FRAC_PI_2),
                         _ => {}
                     }
-                    let quarter = match r.kernels {
-                        Kernels::Scalar(l) => r.trace_quarter(l, pose, &mut s),
-                        #[cfg(target_arch = "x86_64")]
-                        Kernels::Sse2(l) => r.trace_quarter(l, pose, &mut s),
-                        // SAFETY: the token proves that this CPU has AVX2
-                        #[cfg(target_arch = "x86_64")]
-                        Kernels::Avx2(l) => unsafe { quarter_avx2(&r, l, pose, &mut s) },
-                    };
-                    assert!(quarter, "{pose:?} looks along an axis");
+                    assert!(trace_quarter_with(&r, pose, &mut s), "{pose:?} looks along an axis");
                     let (dirs, spans, xs) = (s.dirs.clone(), s.spans.clone(), s.crossings.clone());
                     r.trace_columns(pose, &mut s);
                     assert_eq!(dirs, s.dirs, "{pose:?}");
@@ -612,6 +604,18 @@ fn quarter_avx2(r: &Renderer, l: lanes::Avx2, pose: Pose, s: &mut Scratch) -> bo
     r.trace_quarter(l, pose, s)
 }
 
+/// `Renderer::trace_quarter` with the renderer's own kernels.
+fn trace_quarter_with(r: &Renderer, pose: Pose, s: &mut Scratch) -> bool {
+    match r.kernels {
+        Kernels::Scalar(l) => r.trace_quarter(l, pose, s),
+        #[cfg(target_arch = "x86_64")]
+        Kernels::Sse2(l) => r.trace_quarter(l, pose, s),
+        // SAFETY: the token proves that this CPU has AVX2
+        #[cfg(target_arch = "x86_64")]
+        Kernels::Avx2(l) => unsafe { quarter_avx2(r, l, pose, s) },
+    }
+}
+
 #[test]
 fn views_off_the_axes_and_odd_widths_take_the_grid_walk() {
     let r = renderer(&one_room());
@@ -646,15 +650,7 @@ fn a_column_with_more_crossings_than_slots_takes_the_grid_walk() {
         let r = renderer(&house).with_simd(simd);
         let mut s = Scratch::default();
         s.fit(64, 64, r.boxes.len());
-        let quarter = match r.kernels {
-            Kernels::Scalar(l) => r.trace_quarter(l, pose, &mut s),
-            #[cfg(target_arch = "x86_64")]
-            Kernels::Sse2(l) => r.trace_quarter(l, pose, &mut s),
-            // SAFETY: the token proves that this CPU has AVX2
-            #[cfg(target_arch = "x86_64")]
-            Kernels::Avx2(l) => unsafe { quarter_avx2(&r, l, pose, &mut s) },
-        };
-        assert!(!quarter, "{simd:?}: the middle columns cross all 30 boards");
+        assert!(!trace_quarter_with(&r, pose, &mut s), "{simd:?}: the middle columns cross all 30 boards");
         let mut f = Frame::new(64, 64);
         r.render(pose, &mut f);
         frames.push(f);

@@ -287,8 +287,8 @@ impl Renderer {
             for v in c0 as usize / L::N..=c1 as usize / L::N {
                 let Hit { t_in, t_out, t_near, hit, x_face } = frame.test(l, slab, v, &view.inv);
                 let wall = l.load(&q.wall[v * L::N..(v + 1) * L::N]);
-                // in front of the wall: `t_in <= wall`
-                let bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in));
+                // in front of the wall (`t_in <= wall`), in columns of the image
+                let bits = l.mask_bits(hit) & !l.mask_bits(l.lt(wall, t_in)) & valid(v);
                 if bits == 0 {
                     continue;
                 }
@@ -306,7 +306,6 @@ impl Renderer {
                 l.store_i(&mut fronts[..L::N], l.or(f0, l.shl::<16>(f1)));
                 // every lane into its column's next slot, but only a hit advances the count: no
                 // branch per crossing (a slot past `CAP` takes the rest, and flags an overflow)
-                let bits = bits & valid(v);
                 let counts = &mut q.count[v * L::N..(v + 1) * L::N];
                 let slots = &mut crossings[v * L::N * SLOTS..(v + 1) * L::N * SLOTS];
                 for lane in 0..L::N {

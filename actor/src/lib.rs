@@ -15,11 +15,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use candle_core::Device;
-use cogmap_env::episode::{Env, EnvError, EpisodeConfig, World};
-use cogmap_env::nav::Action;
-use cogmap_env::render::Camera;
-use cogmap_env::service::client::ClientError;
-use cogmap_env::service::pool::env_seed;
+use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
+use cogmap_sim::nav::Action;
+use cogmap_sim::render::Camera;
+use cogmap_env_server::client::ClientError;
+use cogmap_env_server::pool::env_seed;
 use cogmap_learner::obs::{ObsError, ObsSpec, batch_input};
 use cogmap_learner::predicted::PredictError;
 use cogmap_learner::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, LearnerError, PolicyReplica, WeightsSnapshot};

@@ -1,7 +1,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use super::*;
-use cogmap_env::procgen::{Split, generate_split};
+use cogmap_sim::procgen::{Split, generate_split};
 use cogmap_learner::{Learner, LearnerConfig};
 use cogmap_link::{Bytes, Weights};
 use cogmap_models::nets::PolicyVariant;

@@ -3,8 +3,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use cogmap_actor::{Actor, ActorConfig, make_envs};
-use cogmap_env::episode::EpisodeConfig;
-use cogmap_env::procgen::Split;
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_sim::procgen::Split;
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
 use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::{Learner, LearnerConfig};

@@ -13,13 +13,13 @@ use cogmap_actor::{
     Actor, ActorConfig, ActorError, EnvBatch, EnvServerAddr, LocalEnvs, Planes, RemoteConfig, RemoteEnvs, Stepped,
     episode_seed, make_envs,
 };
-use cogmap_env::category::num_classes;
-use cogmap_env::episode::EpisodeConfig;
-use cogmap_env::nav::Action;
-use cogmap_env::procgen::Split;
-use cogmap_env::service::grpc::{ServerConfig, serve_grpc};
-use cogmap_env::service::ipc::{IpcError, serve_ipc};
-use cogmap_env::service::pool::{EnvPool, PoolConfig};
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_sim::nav::Action;
+use cogmap_sim::procgen::Split;
+use cogmap_env_server::grpc::{ServerConfig, serve_grpc};
+use cogmap_env_server::ipc::{IpcError, serve_ipc};
+use cogmap_env_server::pool::{EnvPool, PoolConfig};
 use cogmap_learner::eval::load_houses;
 use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::predicted::{Predictor, PredictorPaths};

@@ -13,7 +13,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, LocalEnvs, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
-use cogmap_env::procgen::Split;
+use cogmap_sim::procgen::Split;
 use cogmap_learner::eval::load_houses;
 use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::predicted::{Predictor, PredictorPaths};

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cogmap_env::procgen::Split;
+use cogmap_sim::procgen::Split;
 use cogmap_learner::metrics::unix_time;
 use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{

@@ -6,14 +6,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
-use cogmap_env::category::Category;
-use cogmap_env::episode::{EpisodeConfig, GoalKind, TargetSet, World};
-use cogmap_env::house::House;
-use cogmap_env::nav::State;
-use cogmap_env::procgen::{Split, generate, generate_split};
-use cogmap_env::render::{Camera, Frame, Pose};
-use cogmap_env::topdown::{MapSpec, SEMANTIC_SCALES, free_space_map, semantic_map};
-use cogmap_env::{category, viz};
+use cogmap_sim::category::Category;
+use cogmap_sim::episode::{EpisodeConfig, GoalKind, TargetSet, World};
+use cogmap_sim::house::House;
+use cogmap_sim::nav::State;
+use cogmap_sim::procgen::{Split, generate, generate_split};
+use cogmap_sim::render::{Camera, Frame, Pose};
+use cogmap_sim::topdown::{MapSpec, SEMANTIC_SCALES, free_space_map, semantic_map};
+use cogmap_sim::{category, viz};
 
 /// Arguments of `cogmap render`.
 #[derive(clap::Args, Debug, Clone)]
@@ -66,7 +66,7 @@ fn save(img: &image::RgbImage, path: &Path) -> anyhow::Result<()> {
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
         .with_context(|| format!("encoding {}", path.display()))?;
-    cogmap_env::util::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
+    cogmap_sim::util::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `cogmap render`.
@@ -91,7 +91,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     };
     let world = Arc::new(World::new(house.clone()).context("preparing the house")?);
     let config = EpisodeConfig { targets, ..EpisodeConfig::default() };
-    let env = cogmap_env::episode::Env::new(world.clone(), camera, config, args.episode_seed)
+    let env = cogmap_sim::episode::Env::new(world.clone(), camera, config, args.episode_seed)
         .context("starting an episode in the house")?;
     // every input is checked: only now is anything written
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -154,7 +154,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         "actions": path.iter().map(|a| a.name()).collect::<Vec<_>>(),
     });
     let text = serde_json::to_string_pretty(&summary).context("encoding the summary")?;
-    cogmap_env::util::write_atomic(&args.out.join("episode.json"), text.as_bytes()).context("writing episode.json")?;
+    cogmap_sim::util::write_atomic(&args.out.join("episode.json"), text.as_bytes()).context("writing episode.json")?;
     println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
     Ok(())
 }

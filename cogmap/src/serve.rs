@@ -7,12 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use cogmap_env::episode::EpisodeConfig;
-use cogmap_env::procgen::Split;
-use cogmap_env::service::client::{EnvClient, GrpcEnvClient};
-use cogmap_env::service::grpc::{ServerConfig, parse_split, serve_grpc};
-use cogmap_env::service::ipc::{IpcEnvClient, IpcServerConfig};
-use cogmap_env::service::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_sim::procgen::Split;
+use cogmap_env_server::client::{EnvClient, GrpcEnvClient};
+use cogmap_env_server::grpc::{ServerConfig, parse_split, serve_grpc};
+use cogmap_env_server::ipc::{IpcEnvClient, IpcServerConfig};
+use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -78,7 +78,7 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
             let max_clients = ipc_config.max_clients;
             tracing::info!(service = %name, max_clients, "env-server serving iceoryx2 shared memory");
             let thread = std::thread::Builder::new().name("ipc-server".into()).spawn(move || {
-                let result = cogmap_env::service::ipc::serve_ipc_with(&name, pool, stop, &ipc_config);
+                let result = cogmap_env_server::ipc::serve_ipc_with(&name, pool, stop, &ipc_config);
                 let _ = ipc_ended_tx.send(match &result {
                     Ok(()) => "stopped".to_string(),
                     Err(e) => e.to_string(),

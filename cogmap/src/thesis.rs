@@ -20,10 +20,10 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use cogmap_env::category::Category;
-use cogmap_env::episode::{EpisodeConfig, GoalKind, TargetSet};
-use cogmap_env::procgen::Split;
-use cogmap_env::render::Camera;
+use cogmap_sim::category::Category;
+use cogmap_sim::episode::{EpisodeConfig, GoalKind, TargetSet};
+use cogmap_sim::procgen::Split;
+use cogmap_sim::render::Camera;
 use cogmap_learner::LearnerConfig;
 use cogmap_learner::eval::{EvalConfig, EvalReport, load_houses};
 use cogmap_learner::predicted::PredictorPaths;
@@ -317,12 +317,12 @@ pub fn run_study(args: &TrainArgs, study: Study) -> Result<()> {
     }
     let tables = tables(&runs);
     let path = args.out.join("tables.md");
-    cogmap_env::util::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_sim::util::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     let summary =
         StudySummary { preset: study.name(), predicted: &predicted, runs, wall_seconds: wall.elapsed().as_secs_f64() };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = args.out.join("summary.json");
-    cogmap_env::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_sim::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
     println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
     Ok(())
 }

@@ -17,10 +17,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
-use cogmap_env::episode::{EpisodeConfig, TargetSet};
-use cogmap_env::procgen::Split;
-use cogmap_env::service::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
-use cogmap_env::service::ipc::{IpcClientOptions, IpcEnvClient};
+use cogmap_sim::episode::{EpisodeConfig, TargetSet};
+use cogmap_sim::procgen::Split;
+use cogmap_env_server::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
+use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient};
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
 use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
@@ -628,7 +628,7 @@ pub fn train_once(
     };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = out.join("summary.json");
-    cogmap_env::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_sim::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
     if let Err(e) = write_learning_curve(out) {
         tracing::warn!("no learning curve: {e:#}");
     }

@@ -181,7 +181,7 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     let device = candle_core::Device::Cpu;
     let mapper_cfg = MapperConfig { image_size: 32, encoder_channels: vec![8, 8, 8], ..MapperConfig::tiny() };
     Model::<Mapper>::new(&mapper_cfg, 1, &device).unwrap().save(&mapper).unwrap();
-    let classes = cogmap_env::category::num_classes();
+    let classes = cogmap_sim::category::num_classes();
     Model::<Segmenter>::new(&SegmenterConfig::tiny(classes), 2, &device).unwrap().save(&segmenter).unwrap();
     let out = dir.path().join("study");
     let study = || {

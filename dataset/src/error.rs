@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
-use cogmap_env::episode::EnvError;
-use cogmap_env::procgen::{ProcgenError, Split};
+use cogmap_sim::episode::EnvError;
+use cogmap_sim::procgen::{ProcgenError, Split};
 
 /// Why a dataset could not be sampled, written, opened or read.
 #[derive(Debug, thiserror::Error)]

@@ -21,4 +21,4 @@ pub use samples::{
 };
 pub use spec::{DatasetSpec, DistanceSampling, SampleConfig};
 
-pub use cogmap_env::procgen::Split;
+pub use cogmap_sim::procgen::Split;

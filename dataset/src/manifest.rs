@@ -181,7 +181,7 @@ fn empty_samples(spec: &DatasetSpec) -> Samples {
         }
         Kind::Segmenter => Samples::Segmenter(SegmenterSamples { image_size: c.image_size, ..Default::default() }),
         Kind::Planner => Samples::Planner(PlannerSamples {
-            classes: cogmap_env::category::num_classes(),
+            classes: cogmap_sim::category::num_classes(),
             cells: c.planner_cells,
             ..Default::default()
         }),
@@ -403,7 +403,7 @@ impl Dataset {
         let sizes_ok = match &samples {
             Samples::Mapper(s) => s.image_size == c.image_size && s.map_cells == c.map_cells,
             Samples::Segmenter(s) => s.image_size == c.image_size,
-            Samples::Planner(s) => s.cells == c.planner_cells && s.classes == cogmap_env::category::num_classes(),
+            Samples::Planner(s) => s.cells == c.planner_cells && s.classes == cogmap_sim::category::num_classes(),
         };
         if !sizes_ok {
             return Err(corrupt("its sizes differ from the manifest's spec".into()));

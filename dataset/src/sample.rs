@@ -7,13 +7,13 @@
 use std::collections::BTreeMap;
 use std::f32::consts::FRAC_PI_2;
 
-use cogmap_env::category::{Category, num_classes};
-use cogmap_env::episode::World;
-use cogmap_env::nav::{Action, State};
-use cogmap_env::procgen::{Split, generate_split, house_seed};
-use cogmap_env::render::{Frame, Pose, Renderer};
-use cogmap_env::scene::Scene;
-use cogmap_env::topdown::{free_space_map, semantic_pyramid};
+use cogmap_sim::category::{Category, num_classes};
+use cogmap_sim::episode::World;
+use cogmap_sim::nav::{Action, State};
+use cogmap_sim::procgen::{Split, generate_split, house_seed};
+use cogmap_sim::render::{Frame, Pose, Renderer};
+use cogmap_sim::scene::Scene;
+use cogmap_sim::topdown::{free_space_map, semantic_pyramid};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -238,7 +238,7 @@ fn sample_segmenter(
 /// by oracle distance (ascending).
 struct TargetTable {
     target: Category,
-    goals: std::sync::Arc<cogmap_env::episode::Goals>,
+    goals: std::sync::Arc<cogmap_sim::episode::Goals>,
     /// (distance, states at that distance), ascending.
     by_distance: Vec<(u32, Vec<State>)>,
     /// Ranges of `by_distance` whose distances fall in the bins 1-2, 3-4, 5-8, 9-16, ...
@@ -383,8 +383,8 @@ fn planner_maps(scene: &Scene, state: State, cells: usize, scratch: &mut [u8], o
 mod tests {
     use super::*;
 
-    use cogmap_env::nav::Oracle;
-    use cogmap_env::render::Frame;
+    use cogmap_sim::nav::Oracle;
+    use cogmap_sim::render::Frame;
 
     fn world(index: u64) -> World {
         World::new(generate_split(Split::Train, index).unwrap()).unwrap()
@@ -453,7 +453,7 @@ mod tests {
         let s = sample_house(Kind::Segmenter, split, index, 10, seed, &cfg).unwrap().into_segmenter().unwrap();
         s.validate().unwrap();
         assert_eq!(s.n, 10);
-        let classes = cogmap_env::category::num_classes();
+        let classes = cogmap_sim::category::num_classes();
         assert!(s.labels.iter().all(|&c| usize::from(c) < classes));
         let distinct: std::collections::BTreeSet<u8> = s.labels.iter().copied().collect();
         assert!(distinct.len() >= 4, "{distinct:?}");

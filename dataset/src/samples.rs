@@ -1,6 +1,6 @@
 //! In-memory sample sets, one per kind: flat u8 buffers laid out as the networks take them.
 
-use cogmap_env::nav::Action;
+use cogmap_sim::nav::Action;
 
 use crate::error::DatasetError;
 use crate::kind::Kind;
@@ -13,7 +13,7 @@ pub const MAP_OCCUPIED: u8 = 0;
 pub const MAP_FREE: u8 = 1;
 /// The cross-views of a mapper sample, in order: front, right, back, left.
 pub const VIEWS: usize = 4;
-/// The planner's map scales (`cogmap_env::topdown::SEMANTIC_SCALES`), largest first.
+/// The planner's map scales (`cogmap_sim::topdown::SEMANTIC_SCALES`), largest first.
 pub const SCALES: usize = 3;
 
 /// Mapper samples: the 4 cross-view RGB images and the egocentric free-space map of each state.
@@ -29,7 +29,7 @@ pub struct MapperSamples {
     /// `cogmap_models::nets::Mapper` takes after dividing by 255).
     pub views: Vec<u8>,
     /// `n * S * S` labels in the mapper's channel order: `MAP_OCCUPIED` (0) or `MAP_FREE` (1).
-    /// Row 0 is the far edge ahead of the agent, column 0 its left (`cogmap_env::topdown`).
+    /// Row 0 is the far edge ahead of the agent, column 0 its left (`cogmap_sim::topdown`).
     pub maps: Vec<u8>,
 }
 
@@ -42,7 +42,7 @@ pub struct SegmenterSamples {
     pub image_size: usize,
     /// `n * 3 * H * W` RGB bytes, channel-first.
     pub images: Vec<u8>,
-    /// `n * H * W` class ids (`cogmap_env::category`, below `num_classes()`).
+    /// `n * H * W` class ids (`cogmap_sim::category`, below `num_classes()`).
     pub labels: Vec<u8>,
 }
 
@@ -51,7 +51,7 @@ pub struct SegmenterSamples {
 pub struct PlannerSamples {
     /// The number of samples.
     pub n: usize,
-    /// Classes C per map cell (`cogmap_env::category::num_classes()`).
+    /// Classes C per map cell (`cogmap_sim::category::num_classes()`).
     pub classes: usize,
     /// Side S of each scale in cells.
     pub cells: usize,
@@ -112,7 +112,7 @@ impl SegmenterSamples {
     pub fn validate(&self) -> Result<(), DatasetError> {
         check_len("segmenter images", self.images.len(), self.n * self.image_per_sample())?;
         check_len("segmenter labels", self.labels.len(), self.n * self.labels_per_sample())?;
-        let classes = cogmap_env::category::num_classes();
+        let classes = cogmap_sim::category::num_classes();
         check_max("segmenter class id", &self.labels, (classes - 1) as u8)
     }
 

@@ -1,10 +1,10 @@
 //! What a dataset holds: the sampling config and the full dataset spec.
 
-use cogmap_env::episode::GoalKind;
-use cogmap_env::nav::CELL;
-use cogmap_env::procgen::{SPLIT_INDEX_LIMIT, Split};
-use cogmap_env::render::Camera;
-use cogmap_env::topdown::MapSpec;
+use cogmap_sim::episode::GoalKind;
+use cogmap_sim::nav::CELL;
+use cogmap_sim::procgen::{SPLIT_INDEX_LIMIT, Split};
+use cogmap_sim::render::Camera;
+use cogmap_sim::topdown::MapSpec;
 use serde::{Deserialize, Serialize};
 
 use crate::error::DatasetError;

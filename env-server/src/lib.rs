@@ -1,19 +1,13 @@
-//! cogmap's world: procedurally generated houses, the thesis's discrete navigation setting with an
-//! exact oracle, a fast CPU renderer (RGB, depth, semantics, top-down ground truth), episodes with
-//! the thesis's reward, and the `EnvService` that serves batches of environments over gRPC and
-//! iceoryx2 shared memory.
-//!
-//! The simulator modules (`house`, `procgen`, `scene`, `render`, `topdown`, `nav`, `episode`) know
-//! nothing of the wire; `service` is the transport edge.
+//! The EnvService: the simulator's environments behind the wire. A transport-neutral pool of
+//! environments (`pool`) is served over gRPC (`grpc`) and iceoryx2 shared memory (`ipc`); the
+//! client side (`client`) is one `EnvClient` trait, so callers and tests are written once for both
+//! transports. The simulator itself is the `cogmap-sim` crate.
 
-pub mod category;
-pub mod episode;
-pub mod house;
-pub mod nav;
-pub mod procgen;
-pub mod render;
-pub mod scene;
-pub mod service;
-pub mod topdown;
-pub mod util;
-pub mod viz;
+pub mod client;
+pub mod grpc;
+pub mod ipc;
+pub mod pool;
+
+pub use client::{ClientError, EnvClient, GrpcEnvClient, ServiceInfo};
+pub use grpc::{ServerConfig, ServiceError, serve_grpc};
+pub use pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};

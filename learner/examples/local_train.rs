@@ -9,10 +9,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
-use cogmap_env::episode::{Env, EpisodeConfig, World};
-use cogmap_env::nav::Action;
-use cogmap_env::procgen::{Split, generate_split};
-use cogmap_env::render::Camera;
+use cogmap_sim::episode::{Env, EpisodeConfig, World};
+use cogmap_sim::nav::Action;
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_sim::render::Camera;
 use cogmap_learner::eval::{EvalConfig, EvalPolicy, evaluate};
 use cogmap_learner::obs::{ObsSpec, batch_input, ground_truth};
 use cogmap_learner::{ChunkBuilder, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, PolicyReplica};

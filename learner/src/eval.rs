@@ -10,11 +10,11 @@
 use std::sync::Arc;
 
 use candle_core::Device;
-use cogmap_env::episode::{EnvError, EpisodeConfig, TargetSet, World};
-use cogmap_env::nav::Action;
-use cogmap_env::procgen::{ProcgenError, Split, generate_split};
-use cogmap_env::render::Camera;
-use cogmap_env::{episode::Env, episode::GoalKind};
+use cogmap_sim::episode::{EnvError, EpisodeConfig, TargetSet, World};
+use cogmap_sim::nav::Action;
+use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
+use cogmap_sim::render::Camera;
+use cogmap_sim::{episode::Env, episode::GoalKind};
 use cogmap_models::nets::{Model, Policy, PolicyConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

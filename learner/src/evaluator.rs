@@ -10,7 +10,7 @@ use std::thread::JoinHandle;
 use std::time::Instant;
 
 use candle_core::Device;
-use cogmap_env::procgen::Split;
+use cogmap_sim::procgen::Split;
 use cogmap_models::nets::PolicyConfig;
 use serde::{Deserialize, Serialize};
 

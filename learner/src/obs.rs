@@ -15,10 +15,10 @@
 //! pixels square.
 
 use candle_core::{Device, Tensor};
-use cogmap_env::category::num_classes;
-use cogmap_env::episode::Env;
-use cogmap_env::render::{Frame, Pose};
-use cogmap_env::topdown::{MapSpec, free_space_map};
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::Env;
+use cogmap_sim::render::{Frame, Pose};
+use cogmap_sim::topdown::{MapSpec, free_space_map};
 use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant};
 use serde::{Deserialize, Serialize};
 
@@ -164,9 +164,9 @@ pub fn policy_input(variant: PolicyVariant, planes: Vec<Tensor>) -> candle_core:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cogmap_env::episode::{EpisodeConfig, World};
-    use cogmap_env::procgen::{Split, generate_split};
-    use cogmap_env::render::Camera;
+    use cogmap_sim::episode::{EpisodeConfig, World};
+    use cogmap_sim::procgen::{Split, generate_split};
+    use cogmap_sim::render::Camera;
     use std::sync::Arc;
 
     fn env(side: usize) -> Env {
@@ -199,7 +199,7 @@ mod tests {
             assert!(planes[1].iter().all(|&v| v == 0.0 || v == 1.0));
             assert_eq!(pixels as u32, e.target_pixels(), "the mask is the target's pixels");
             seen_target |= pixels > 0.0;
-            let a = e.optimal_actions().first().copied().unwrap_or(cogmap_env::nav::Action::RotateLeft);
+            let a = e.optimal_actions().first().copied().unwrap_or(cogmap_sim::nav::Action::RotateLeft);
             if e.step(a).done {
                 break;
             }

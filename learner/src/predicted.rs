@@ -21,9 +21,9 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Tensor};
-use cogmap_env::category::num_classes;
-use cogmap_env::episode::Env;
-use cogmap_env::render::Frame;
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::Env;
+use cogmap_sim::render::Frame;
 use cogmap_models::nets::mapper::FREE;
 use cogmap_models::nets::{Mapper, Model, NetError, Network, PolicyConfig, PolicyVariant, Segmenter};
 use serde::{Deserialize, Serialize};
@@ -592,9 +592,9 @@ mod tests {
 #[cfg(test)]
 mod load_tests {
     use super::*;
-    use cogmap_env::episode::{EpisodeConfig, World};
-    use cogmap_env::procgen::{Split, generate_split};
-    use cogmap_env::render::Camera;
+    use cogmap_sim::episode::{EpisodeConfig, World};
+    use cogmap_sim::procgen::{Split, generate_split};
+    use cogmap_sim::render::Camera;
     use cogmap_models::nets::{MapperConfig, SegmenterConfig};
     use std::sync::Arc;
 

@@ -5,10 +5,10 @@
 use std::sync::Arc;
 
 use candle_core::Device;
-use cogmap_env::episode::{Env, EpisodeConfig, World};
-use cogmap_env::nav::Action;
-use cogmap_env::procgen::{Split, generate_split};
-use cogmap_env::render::Camera;
+use cogmap_sim::episode::{Env, EpisodeConfig, World};
+use cogmap_sim::nav::Action;
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_sim::render::Camera;
 use cogmap_learner::obs::{ObsSpec, batch_input, ground_truth};
 use cogmap_learner::{Chunk, ChunkBuilder, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, PolicyReplica};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};

@@ -35,10 +35,10 @@ pub enum PretrainError {
     Optim(#[from] cogmap_models::optim::OptimError),
     /// The simulator could not build a house or an episode.
     #[error("simulator: {0}")]
-    Env(#[from] cogmap_env::episode::EnvError),
+    Env(#[from] cogmap_sim::episode::EnvError),
     /// A house could not be generated.
     #[error("house generation: {0}")]
-    Procgen(#[from] cogmap_env::procgen::ProcgenError),
+    Procgen(#[from] cogmap_sim::procgen::ProcgenError),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

@@ -5,10 +5,10 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use cogmap_env::episode::{Env, EpisodeConfig, World};
-use cogmap_env::nav::{Action, State};
-use cogmap_env::procgen::{Split, generate_split};
-use cogmap_env::render::Camera;
+use cogmap_sim::episode::{Env, EpisodeConfig, World};
+use cogmap_sim::nav::{Action, State};
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_sim::render::Camera;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;

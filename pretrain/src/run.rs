@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use candle_core::Device;
 use cogmap_dataset::{Dataset, DatasetSpec, Kind, SampleConfig, Samples, Split, sample_house};
-use cogmap_env::render::Camera;
+use cogmap_sim::render::Camera;
 use cogmap_models::checkpoint;
 use cogmap_models::nets::{Mapper, MapperConfig, Model, Planner, PlannerConfig, Segmenter, SegmenterConfig};
 use serde::{Deserialize, Serialize};
@@ -172,7 +172,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PretrainError + '_ {
 fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
     let bytes =
         serde_json::to_vec_pretty(value).map_err(|source| PretrainError::Json { path: path.to_path_buf(), source })?;
-    cogmap_env::util::write_atomic(path, &bytes).map_err(io(path))
+    cogmap_sim::util::write_atomic(path, &bytes).map_err(io(path))
 }
 
 /// Opens a dataset for `kind`, refusing a missing, corrupt or wrong-kind one.

@@ -6,11 +6,11 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use cogmap_env::category::num_classes;
-use cogmap_env::episode::EpisodeConfig;
-use cogmap_env::service::client::{ClientError, EnvClient, GrpcEnvClient};
-use cogmap_env::service::grpc::{ServerConfig, ServiceError, serve_grpc};
-use cogmap_env::service::pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolConfig};
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_env_server::client::{ClientError, EnvClient, GrpcEnvClient};
+use cogmap_env_server::grpc::{ServerConfig, ServiceError, serve_grpc};
+use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolConfig};
 use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::env_service_client::EnvServiceClient;
 use tokio::sync::oneshot;

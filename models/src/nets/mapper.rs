@@ -64,7 +64,7 @@ pub struct MapperConfig {
     /// Channels of each decoder up-sampling stage (nearest x2 + 3x3 conv); their count is
     /// log2(`map_size` / bottleneck side).
     pub decoder_channels: Vec<usize>,
-    /// Cells per side of the output map (`cogmap_env::topdown` free-space map `cells`).
+    /// Cells per side of the output map (`cogmap_sim::topdown` free-space map `cells`).
     pub map_size: usize,
     /// Metres covered by the output map's side (the free-space map's `extent`); documents which
     /// ground truth the network was trained on, not used by the computation.
@@ -137,7 +137,7 @@ impl MapperConfig {
     }
 }
 
-/// The free-space class index of each cell of a `cogmap_env::topdown::free_space_map` (1 occupied,
+/// The free-space class index of each cell of a `cogmap_sim::topdown::free_space_map` (1 occupied,
 /// 0 free) in the mapper's channel order ([`OCCUPIED`], [`FREE`]).
 pub fn labels_from_topdown(map: &[u8]) -> Vec<u32> {
     map.iter().map(|&b| if b != 0 { OCCUPIED } else { FREE }).collect()

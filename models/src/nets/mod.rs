@@ -36,7 +36,7 @@ pub use segmenter::{Segmenter, SegmenterConfig};
 /// The 6 discrete actions of the thesis (move forward/backward, rotate left/right, shift left/right).
 pub const NUM_ACTIONS: usize = 6;
 
-/// The number of semantic classes of cogmap's simulator (`cogmap_env::category::num_classes()`).
+/// The number of semantic classes of cogmap's simulator (`cogmap_sim::category::num_classes()`).
 pub const COGMAP_CLASSES: usize = 39;
 
 /// Why a [`Model`] could not be built, saved or loaded.

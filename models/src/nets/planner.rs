@@ -59,7 +59,7 @@ pub struct PlannerConfig {
     pub num_classes: usize,
     /// Cells S per side of every scale's map.
     pub map_size: usize,
-    /// Side in metres of each scale, largest first (`cogmap_env::topdown::SEMANTIC_SCALES`); each
+    /// Side in metres of each scale, largest first (`cogmap_sim::topdown::SEMANTIC_SCALES`); each
     /// must be a fraction of the previous one that maps to a whole number of cells.
     pub scale_extents_m: Vec<f32>,
     /// Fusion of the inputs into the reward map.
@@ -166,7 +166,7 @@ impl PlannerConfig {
 #[derive(Clone, Debug)]
 pub struct PlannerInput {
     /// One (B, C, S, S) f32 semantic map per scale, largest first (multi-hot cells, as
-    /// `cogmap_env::topdown::semantic_map` after moving the class axis first).
+    /// `cogmap_sim::topdown::semantic_map` after moving the class axis first).
     pub maps: Vec<Tensor>,
     /// The target class, one-hot (B, C) f32 (see [`super::one_hot`]).
     pub target: Tensor,

@@ -12,9 +12,9 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Streaming};
 
-use crate::episode::EpisodeConfig;
-use crate::service::grpc::{episode_to_proto, house_to_proto, obs_from_proto, spec_to_proto};
-use crate::service::pool::{HouseSource, ObsSpec, Observation, PoolError};
+use cogmap_sim::episode::EpisodeConfig;
+use crate::grpc::{episode_to_proto, house_to_proto, obs_from_proto, spec_to_proto};
+use crate::pool::{HouseSource, ObsSpec, Observation, PoolError};
 
 /// Server limits and the class list, as any transport reports them.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -94,7 +94,7 @@ impl From<tonic::Status> for ClientError {
 
 impl From<PoolError> for ClientError {
     fn from(e: PoolError) -> Self {
-        ClientError::Status { code: crate::service::grpc::code_of(&e), message: e.to_string() }
+        ClientError::Status { code: crate::grpc::code_of(&e), message: e.to_string() }
     }
 }
 

@@ -13,13 +13,13 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
-use crate::category::{Category, num_classes};
-use crate::episode::{Env, EnvError, EpisodeConfig, StepResult, World};
-use crate::house::House;
-use crate::nav::{Action, State};
-use crate::procgen::{Split, generate, generate_split};
-use crate::render::{Camera, Frame, Pose};
-use crate::topdown::{MapSpec, SEMANTIC_SCALES, free_space_map, semantic_map};
+use cogmap_sim::category::{Category, num_classes};
+use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, StepResult, World};
+use cogmap_sim::house::House;
+use cogmap_sim::nav::{Action, State};
+use cogmap_sim::procgen::{Split, generate, generate_split};
+use cogmap_sim::render::{Camera, Frame, Pose};
+use cogmap_sim::topdown::{MapSpec, SEMANTIC_SCALES, free_space_map, semantic_map};
 
 /// Which house an environment plays in.
 #[derive(Clone, Debug, PartialEq)]

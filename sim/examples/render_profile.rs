@@ -1,7 +1,7 @@
 //! A fixed rendering workload for profilers (callgrind, perf): the frames of `cogmap bench env`
 //! (64x64 RGB + depth + semantics of grid-state views in training houses 0..4, one thread).
 //!
-//! `cargo run --release -p cogmap-env --example render_profile -- [frames] [simd] [check] [poses=N]`
+//! `cargo run --release -p cogmap-sim --example render_profile -- [frames] [simd] [check] [poses=N]`
 //! renders `frames` (default 2000) views with the fastest kernels (`best`), or `scalar`, `sse2` or `avx2`;
 //! with `check` it then renders the 4096 poses once more and prints a hash of every byte, so that
 //! builds can be compared. Besides frames per wall-clock second it prints frames per second of the
@@ -11,9 +11,9 @@
 
 use std::sync::Arc;
 
-use cogmap_env::episode::World;
-use cogmap_env::procgen::{Split, generate_split};
-use cogmap_env::render::{Camera, Frame, Pose, Renderer, Simd};
+use cogmap_sim::episode::World;
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_sim::render::{Camera, Frame, Pose, Renderer, Simd};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -15,18 +15,18 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use cogmap_env_server::client::{ClientError, EnvClient, GrpcEnvClient};
+use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient, ObservationView};
+use cogmap_env_server::pool::{self, HouseSource, Observation};
+use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_rollout::EpisodeSummary;
+use cogmap_rollout::obs::{ObsError, ObsSpec, ground_truth};
+use cogmap_rollout::predicted::{Predictor, PredictorPaths, ViewsRef};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::{Env, EpisodeConfig};
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::Split;
-use cogmap_env_server::client::{ClientError, EnvClient, GrpcEnvClient};
-use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient, ObservationView};
-use cogmap_env_server::pool::{self, HouseSource, Observation};
-use cogmap_learner::EpisodeSummary;
-use cogmap_learner::obs::{ObsError, ObsSpec, ground_truth};
-use cogmap_learner::predicted::{Predictor, PredictorPaths, ViewsRef};
-use cogmap_link::Reconnect;
-use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_transport::Reconnect;
 use tonic::Code;
 
 use crate::{ActorError, mix, sleep_unless};

@@ -5,7 +5,7 @@
 //! forward pass per step with its [`PolicyReplica`], samples actions with a seeded RNG, and every
 //! `chunk_steps` steps per environment hands one encoded [`Chunk`] per environment to a
 //! [`ChunkSink`]. Between chunks it polls a [`WeightSource`] (never blocking, never going back to
-//! an older version). The transports (iceoryx2, gRPC) are the `cogmap_link` types behind those
+//! an older version). The transports (iceoryx2, gRPC) are the `cogmap_transport` types behind those
 //! two traits, so the loop is tested with in-memory ones.
 
 pub mod envs;
@@ -15,16 +15,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use candle_core::Device;
+use cogmap_env_server::client::ClientError;
+use cogmap_env_server::pool::env_seed;
+use cogmap_models::nets::PolicyConfig;
+use cogmap_rollout::obs::{ObsError, ObsSpec, batch_input};
+use cogmap_rollout::predicted::PredictError;
+use cogmap_rollout::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyReplica, ReplicaError, WeightsSnapshot};
 use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::render::Camera;
-use cogmap_env_server::client::ClientError;
-use cogmap_env_server::pool::env_seed;
-use cogmap_learner::obs::{ObsError, ObsSpec, batch_input};
-use cogmap_learner::predicted::PredictError;
-use cogmap_learner::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, LearnerError, PolicyReplica, WeightsSnapshot};
-use cogmap_link::{ChunkSink, LinkError, Reconnect, WeightSource};
-use cogmap_models::nets::PolicyConfig;
+use cogmap_transport::{ChunkSink, Reconnect, TransportError, WeightSource};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -52,13 +52,13 @@ pub enum ActorError {
     Candle(#[from] candle_core::Error),
     /// The replica could not be built or refused weights.
     #[error("policy replica: {0}")]
-    Replica(#[from] LearnerError),
+    Replica(#[from] ReplicaError),
     /// A chunk could not be assembled or encoded.
     #[error("chunk: {0}")]
     Chunk(#[from] ChunkError),
     /// The chunk channel failed for good.
     #[error("chunk channel: {0}")]
-    Link(#[from] LinkError),
+    Transport(#[from] TransportError),
     /// An env-server failed in a way reconnecting does not mend (or could not be reached at
     /// the start).
     #[error("env-server {addr}: {source}")]
@@ -340,15 +340,15 @@ impl Actor {
             let bytes = chunk.encode()?;
             match sink.send(chunk.header.weight_version, &bytes) {
                 Ok(_) => self.stats.chunks_sent += 1,
-                Err(LinkError::Disconnected { lost, .. }) => {
+                Err(TransportError::Disconnected { lost, .. }) => {
                     tracing::warn!(lost, "the learner went away; the sink reconnects");
                     self.stats.chunks_lost += lost.max(1) as u64;
                 }
-                Err(LinkError::NoPeer(addr)) => {
+                Err(TransportError::NoPeer(addr)) => {
                     tracing::warn!("no learner at {addr}; chunk {} dropped", chunk.header.sequence);
                     self.stats.chunks_lost += 1;
                 }
-                Err(e @ LinkError::Refused { .. }) => {
+                Err(e @ TransportError::Refused { .. }) => {
                     tracing::warn!("{e}");
                     self.stats.chunks_lost += 1;
                 }

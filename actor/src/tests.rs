@@ -1,10 +1,10 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use super::*;
-use cogmap_sim::procgen::{Split, generate_split};
-use cogmap_learner::{Learner, LearnerConfig};
-use cogmap_link::{Bytes, Weights};
 use cogmap_models::nets::PolicyVariant;
+use cogmap_models::nets::{Model, Policy};
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_transport::{Bytes, Weights};
 
 /// Keeps every payload; `fail` makes the next sends report a lost learner.
 #[derive(Default)]
@@ -14,15 +14,15 @@ struct MemSink {
 }
 
 impl ChunkSink for MemSink {
-    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, LinkError> {
+    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, TransportError> {
         if self.fail > 0 {
             self.fail -= 1;
-            return Err(LinkError::Disconnected { addr: "mem".into(), lost: 0 });
+            return Err(TransportError::Disconnected { addr: "mem".into(), lost: 0 });
         }
         self.sent.push((weight_version, payload.to_vec()));
         Ok(self.sent.len() as u64 - 1)
     }
-    fn flush(&mut self) -> Result<(), LinkError> {
+    fn flush(&mut self) -> Result<(), TransportError> {
         Ok(())
     }
     fn in_flight(&self) -> usize {
@@ -38,7 +38,7 @@ struct MemSource {
 }
 
 impl WeightSource for MemSource {
-    fn latest(&mut self) -> Result<Option<Weights>, LinkError> {
+    fn latest(&mut self) -> Result<Option<Weights>, TransportError> {
         let w = self.pending.take();
         if let Some(w) = &w {
             self.version = w.version;
@@ -50,9 +50,8 @@ impl WeightSource for MemSource {
     }
 }
 
-fn setup(envs: usize, steps: usize) -> (Actor, LearnerConfig) {
+fn setup(envs: usize, steps: usize) -> (Actor, PolicyConfig) {
     let policy = PolicyConfig::tiny(PolicyVariant::Ours);
-    let lcfg = LearnerConfig { policy: policy.clone(), seed: 5, max_chunk_steps: steps, ..LearnerConfig::default() };
     let world = Arc::new(World::new(generate_split(Split::Train, 0).unwrap()).unwrap());
     let episode = EpisodeConfig { max_steps: 10, ..EpisodeConfig::default() };
     let envs = make_envs(&[world], &policy, &episode, envs, 3, 11).unwrap();
@@ -61,17 +60,16 @@ fn setup(envs: usize, steps: usize) -> (Actor, LearnerConfig) {
         incarnation: 7,
         chunk_steps: steps,
         seed: 11,
-        policy,
+        policy: policy.clone(),
         weight_seed: 5,
         obs: ObsSpec::default(),
     };
-    (Actor::new(cfg, envs).unwrap(), lcfg)
+    (Actor::new(cfg, envs).unwrap(), policy)
 }
 
 #[test]
 fn the_loop_emits_valid_numbered_chunks_and_follows_the_weights() {
-    let (mut actor, lcfg) = setup(2, 6);
-    let mut learner = Learner::new(lcfg.clone()).unwrap();
+    let (mut actor, policy) = setup(2, 6);
     let mut sink = MemSink::default();
     let mut source = MemSource::default();
     let stop = AtomicBool::new(false);
@@ -80,7 +78,7 @@ fn the_loop_emits_valid_numbered_chunks_and_follows_the_weights() {
     assert_eq!(sink.sent.len(), 4);
     let chunks: Vec<Chunk> = sink.sent.iter().map(|(_, b)| Chunk::decode(b).unwrap()).collect();
     for (i, c) in chunks.iter().enumerate() {
-        c.validate(&lcfg.policy, lcfg.max_chunk_steps).unwrap();
+        c.validate(&policy, 6).unwrap();
         assert_eq!((c.header.actor_id, c.header.incarnation, c.header.sequence), (3, 7, i as u64));
         assert_eq!(c.header.env_id, (i % 2) as u64);
         assert_eq!(c.header.weight_version, 0);
@@ -94,12 +92,9 @@ fn the_loop_emits_valid_numbered_chunks_and_follows_the_weights() {
     assert!(chunks.iter().map(|c| c.episodes.len()).sum::<usize>() >= 2);
     assert!(chunks.iter().all(|c| c.dones.iter().filter(|d| **d).count() == c.episodes.len()));
 
-    // The actor's version-0 weights are the learner's: the chunks are accepted and learnt from.
-    let out = learner.apply(chunks).unwrap();
-    assert_eq!((out.accepted, out.refused.len(), out.updates.len()), (4, 0, 1));
-
     // A broadcast is applied before the next round; an older one afterwards is ignored.
-    let w = learner.weights().unwrap();
+    let other = Model::<Policy>::new(&policy, 6, &Device::Cpu).unwrap();
+    let w = WeightsSnapshot::of(&other, 1).unwrap();
     assert_eq!(w.version, 1);
     source.pending = Some(Weights { version: w.version, data: Bytes::from(w.bytes.clone()) });
     actor.run(&mut sink, &mut source, &stop, Some(1), &reconnect).unwrap();
@@ -107,7 +102,7 @@ fn the_loop_emits_valid_numbered_chunks_and_follows_the_weights() {
     let c = Chunk::decode(&sink.sent[4].1).unwrap();
     assert_eq!((c.header.sequence, c.header.weight_version), (4, 1));
     assert_eq!(sink.sent[4].0, 1, "the sink is told the chunk's version");
-    let older = Learner::new(lcfg).unwrap().weights().unwrap();
+    let older = WeightsSnapshot::of(&other, 0).unwrap();
     source.pending = Some(Weights { version: 0, data: Bytes::from(older.bytes) });
     assert!(!actor.poll_weights(&mut source));
     assert_eq!((actor.weight_version(), actor.stats().weight_updates), (1, 1));

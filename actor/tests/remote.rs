@@ -13,18 +13,18 @@ use cogmap_actor::{
     Actor, ActorConfig, ActorError, EnvBatch, EnvServerAddr, LocalEnvs, Planes, RemoteConfig, RemoteEnvs, Stepped,
     episode_seed, make_envs,
 };
+use cogmap_env_server::grpc::{ServerConfig, serve_grpc};
+use cogmap_env_server::ipc::{IpcError, serve_ipc};
+use cogmap_env_server::pool::{EnvPool, PoolConfig};
+use cogmap_models::nets::{Mapper, MapperConfig, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig};
+use cogmap_rollout::eval::load_houses;
+use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::predicted::{Predictor, PredictorPaths};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::EpisodeConfig;
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::Split;
-use cogmap_env_server::grpc::{ServerConfig, serve_grpc};
-use cogmap_env_server::ipc::{IpcError, serve_ipc};
-use cogmap_env_server::pool::{EnvPool, PoolConfig};
-use cogmap_learner::eval::load_houses;
-use cogmap_learner::obs::ObsSpec;
-use cogmap_learner::predicted::{Predictor, PredictorPaths};
-use cogmap_link::Reconnect;
-use cogmap_models::nets::{Mapper, MapperConfig, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig};
+use cogmap_transport::Reconnect;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

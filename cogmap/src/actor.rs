@@ -13,13 +13,13 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, LocalEnvs, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
+use cogmap_rollout::eval::load_houses;
+use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::predicted::{Predictor, PredictorPaths};
 use cogmap_sim::procgen::Split;
-use cogmap_learner::eval::load_houses;
-use cogmap_learner::obs::ObsSpec;
-use cogmap_learner::predicted::{Predictor, PredictorPaths};
-use cogmap_link::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
-use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
-use cogmap_link::{ChunkSink, Reconnect, WeightSource};
+use cogmap_transport::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
+use cogmap_transport::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
+use cogmap_transport::{ChunkSink, Reconnect, WeightSource};
 
 use crate::train::Preset;
 

@@ -6,14 +6,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 use anyhow::Context;
-use cogmap_sim::episode::{Env, EpisodeConfig, World};
-use cogmap_sim::nav::Action;
-use cogmap_sim::procgen::{Split, generate_split};
-use cogmap_sim::render::{Camera, Frame, Pose, Renderer};
 use cogmap_env_server::client::{EnvClient, GrpcEnvClient};
 use cogmap_env_server::grpc::{ServerConfig, serve_grpc};
 use cogmap_env_server::ipc::{IpcEnvClient, serve_ipc};
 use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
+use cogmap_sim::episode::{Env, EpisodeConfig, World};
+use cogmap_sim::nav::Action;
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_sim::render::{Camera, Frame, Pose, Renderer};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -414,7 +414,7 @@ pub struct TransportBenchArgs {
 /// The learner side of `bench transport`, run in a child process: serves, prints `READY <endpoint>`,
 /// drains chunks until its stdin closes, then prints `DRAINED <chunks> <bytes> <out of order>`.
 fn transport_child(kind: &str, args: &TransportBenchArgs) -> anyhow::Result<()> {
-    use cogmap_link::bench::{Transport, run_learner};
+    use cogmap_transport::bench::{Transport, run_learner};
     use std::io::{Read, Write};
     let transport = match kind {
         "ipc" => Transport::Ipc,
@@ -442,9 +442,9 @@ fn transport_child(kind: &str, args: &TransportBenchArgs) -> anyhow::Result<()> 
 }
 
 fn bench_transport(args: TransportBenchArgs) -> anyhow::Result<()> {
-    use cogmap_link::bench::{BenchSink, Figures, Transport, measure};
-    use cogmap_link::grpc::{GrpcChunkSink, GrpcSinkConfig};
-    use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig};
+    use cogmap_transport::bench::{BenchSink, Figures, Transport, measure};
+    use cogmap_transport::grpc::{GrpcChunkSink, GrpcSinkConfig};
+    use cogmap_transport::ipc::{IpcChunkSink, IpcSinkConfig};
     use std::io::BufRead;
     use std::process::{Command, Stdio};
 

@@ -12,16 +12,16 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cogmap_sim::procgen::Split;
 use cogmap_learner::metrics::unix_time;
-use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{
     ApplyOutcome, CheckpointDir, CsvWriter, EvalJob, Evaluator, EvaluatorConfig, EventWriter, JsonlWriter, Learner,
     Metrics, PrometheusServer, VtraceConfig,
 };
-use cogmap_link::grpc::{GrpcServerConfig, GrpcWeightPublisher, serve_grpc};
-use cogmap_link::ipc::{IpcChunkServer, IpcServerConfig, IpcWeightConfig, IpcWeightPublisher};
-use cogmap_link::{ChunkQueue, ChunkSource, LinkError, WeightPublisher};
+use cogmap_rollout::predicted::{Predictor, PredictorPaths};
+use cogmap_sim::procgen::Split;
+use cogmap_transport::grpc::{GrpcServerConfig, GrpcWeightPublisher, serve_grpc};
+use cogmap_transport::ipc::{IpcChunkServer, IpcServerConfig, IpcWeightConfig, IpcWeightPublisher};
+use cogmap_transport::{ChunkQueue, ChunkSource, TransportError, WeightPublisher};
 
 use crate::train::Preset;
 
@@ -206,7 +206,7 @@ enum Serving {
     Grpc {
         rt: tokio::runtime::Runtime,
         stop: Arc<tokio::sync::Notify>,
-        task: tokio::task::JoinHandle<Result<(), LinkError>>,
+        task: tokio::task::JoinHandle<Result<(), TransportError>>,
     },
 }
 
@@ -247,9 +247,9 @@ fn load_or_new(args: &LearnerArgs, preset: &Preset, ckdir: &CheckpointDir) -> Re
 
 /// The chunks of one intake round: decoded and applied; bytes that do not decode are refused and
 /// counted as invalid by the learner, like chunks that fail validation.
-fn apply_received(learner: &mut Learner, batch: &[cogmap_link::Chunk]) -> Result<ApplyOutcome> {
+fn apply_received(learner: &mut Learner, batch: &[cogmap_transport::Chunk]) -> Result<ApplyOutcome> {
     let encoded = batch.iter().map(|c| {
-        let h = cogmap_learner::ChunkHeader {
+        let h = cogmap_rollout::ChunkHeader {
             actor_id: c.header.actor_id,
             incarnation: c.header.incarnation,
             sequence: c.header.seq,
@@ -270,7 +270,7 @@ fn start_evaluator(args: &LearnerArgs, preset: &Preset, learner: &Learner) -> Re
         split: Split::Val,
         first_house: 0,
         houses: args.eval_houses,
-        eval: cogmap_learner::EvalConfig {
+        eval: cogmap_rollout::EvalConfig {
             episodes_per_house: args.eval_episodes,
             predicted: args.predicted().or_else(|| preset.eval.predicted.clone()),
             ..preset.eval.clone()
@@ -390,7 +390,7 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
             match queue.recv_timeout(Duration::from_millis(100)) {
                 Ok(Some(first)) => batch.push(first),
                 Ok(None) => {}
-                Err(LinkError::Closed) => return Ok(()),
+                Err(TransportError::Closed) => return Ok(()),
                 Err(e) => return Err(e).context("receiving chunks"),
             }
             // An actor sends a round's chunks (one per environment) one after another; waiting
@@ -402,7 +402,7 @@ fn run_learner_until(args: LearnerArgs, stop: &AtomicBool) -> Result<()> {
                 match queue.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                     Ok(Some(c)) => batch.push(c),
                     // closed: apply what arrived; the next receive ends the loop
-                    Ok(None) | Err(LinkError::Closed) => break,
+                    Ok(None) | Err(TransportError::Closed) => break,
                     Err(e) => return Err(e).context("receiving chunks"),
                 }
             }
@@ -519,8 +519,8 @@ mod tests {
     use clap::Parser;
     use cogmap_learner::EvalPoint;
     use cogmap_learner::prometheus::parse;
-    use cogmap_link::ChunkSink;
-    use cogmap_link::ipc::{IpcChunkSink, IpcSinkConfig};
+    use cogmap_transport::ChunkSink;
+    use cogmap_transport::ipc::{IpcChunkSink, IpcSinkConfig};
 
     use super::*;
 
@@ -601,8 +601,8 @@ mod tests {
     #[test]
     fn undecodable_bytes_from_the_transport_are_refused_as_invalid() {
         let mut learner = Learner::new(Preset::by_name("tiny").unwrap().learner).unwrap();
-        let chunk = |seq, payload: Vec<u8>| cogmap_link::Chunk {
-            header: cogmap_link::ChunkHeader {
+        let chunk = |seq, payload: Vec<u8>| cogmap_transport::Chunk {
+            header: cogmap_transport::ChunkHeader {
                 actor_id: 4,
                 incarnation: 1,
                 seq,

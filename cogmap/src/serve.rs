@@ -7,12 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use cogmap_sim::episode::EpisodeConfig;
-use cogmap_sim::procgen::Split;
 use cogmap_env_server::client::{EnvClient, GrpcEnvClient};
 use cogmap_env_server::grpc::{ServerConfig, parse_split, serve_grpc};
 use cogmap_env_server::ipc::{IpcEnvClient, IpcServerConfig};
 use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_sim::procgen::Split;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -17,14 +17,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, ValueEnum};
-use cogmap_sim::episode::{EpisodeConfig, TargetSet};
-use cogmap_sim::procgen::Split;
 use cogmap_env_server::client::{EnvClient, GrpcClientConfig, GrpcEnvClient, ServiceInfo};
 use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient};
-use cogmap_learner::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
-use cogmap_learner::predicted::{Predictor, PredictorPaths};
 use cogmap_learner::{CheckpointDir, LearnerConfig, MetricsSnapshot};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_rollout::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
+use cogmap_rollout::predicted::{Predictor, PredictorPaths};
+use cogmap_sim::episode::{EpisodeConfig, TargetSet};
+use cogmap_sim::procgen::Split;
 use serde::Serialize;
 
 /// What the policy sees.

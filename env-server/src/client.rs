@@ -12,9 +12,9 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Streaming};
 
-use cogmap_sim::episode::EpisodeConfig;
 use crate::grpc::{episode_to_proto, house_to_proto, obs_from_proto, spec_to_proto};
 use crate::pool::{HouseSource, ObsSpec, Observation, PoolError};
+use cogmap_sim::episode::EpisodeConfig;
 
 /// Server limits and the class list, as any transport reports them.
 #[derive(Clone, Debug, PartialEq, Eq)]

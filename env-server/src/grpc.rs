@@ -18,11 +18,11 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::server::TcpIncoming;
 use tonic::{Code, Request, Response, Status, Streaming};
 
+use crate::pool::{DEFAULT_MAP_EXTENT, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
 use cogmap_sim::category::{Category, class_name, num_classes};
 use cogmap_sim::episode::{EpisodeConfig, GoalKind, TargetSet};
 use cogmap_sim::nav::State;
 use cogmap_sim::procgen::Split;
-use crate::pool::{DEFAULT_MAP_EXTENT, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
 
 /// The gRPC service name the health service reports on.
 pub const SERVICE_NAME: &str = "cogmap.v1.EnvService";

@@ -63,8 +63,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use cogmap_handoff::{HandoffCopier, Parts};
 use cogmap_proto::v1 as pb;
+use cogmap_shm::{HandoffCopier, Parts};
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
@@ -76,14 +76,14 @@ use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use prost::Message;
 
-use cogmap_sim::category::{Category, class_name, num_classes};
-use cogmap_sim::episode::EpisodeConfig;
-use cogmap_sim::nav::State;
 use crate::client::{ClientError, EnvClient, ServiceInfo};
 use crate::grpc::{
     episode_from_proto, episode_to_proto, house_from_proto, house_to_proto, spec_from_proto, spec_to_proto,
 };
 use crate::pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolError};
+use cogmap_sim::category::{Category, class_name, num_classes};
+use cogmap_sim::episode::EpisodeConfig;
+use cogmap_sim::nav::State;
 
 /// The iceoryx2 service flavour of both ends (thread-safe ports, so a client is `Send`).
 type Svc = ipc_threadsafe::Service;

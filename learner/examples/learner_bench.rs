@@ -12,8 +12,9 @@ use std::time::Instant;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use cogmap_learner::{Chunk, ChunkHeader, EpisodeSummary, Learner, LearnerConfig, Plane, VtraceConfig};
+use cogmap_learner::{Learner, LearnerConfig, VtraceConfig};
 use cogmap_models::nets::PolicyConfig;
+use cogmap_rollout::{Chunk, ChunkHeader, EpisodeSummary, Plane};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

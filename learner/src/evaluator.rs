@@ -1,5 +1,5 @@
 //! Periodic evaluation while training: a background thread that evaluates snapshots of the
-//! learner's weights with the greedy policy on held-out houses ([`crate::eval::evaluate`]), so
+//! learner's weights with the greedy policy on held-out houses ([`cogmap_rollout::eval::evaluate`]), so
 //! that the update loop never waits for it. At most one evaluation is in flight; a snapshot
 //! offered while one runs is refused (the caller skips that round).
 
@@ -10,12 +10,13 @@ use std::thread::JoinHandle;
 use std::time::Instant;
 
 use candle_core::Device;
-use cogmap_sim::procgen::Split;
 use cogmap_models::nets::PolicyConfig;
+use cogmap_sim::procgen::Split;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{EvalConfig, EvalError, EvalPolicy, EvalReport, evaluate, load_houses};
-use crate::learner::{LearnerError, PolicyReplica, WeightsSnapshot};
+use cogmap_rollout::eval::{EvalConfig, EvalError, EvalPolicy, EvalReport, evaluate, load_houses};
+
+use cogmap_rollout::replica::{PolicyReplica, ReplicaError, WeightsSnapshot};
 
 /// Which houses a periodic evaluation uses and how.
 #[derive(Clone, Debug, PartialEq)]
@@ -74,7 +75,7 @@ pub enum EvaluatorError {
     Eval(#[from] EvalError),
     /// The weights could not be loaded into the evaluation policy.
     #[error("periodic evaluation: {0}")]
-    Weights(#[from] LearnerError),
+    Weights(#[from] ReplicaError),
     /// The evaluation thread could not be started.
     #[error("periodic evaluation: starting the thread: {0}")]
     Spawn(std::io::Error),

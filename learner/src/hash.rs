@@ -1,9 +1,4 @@
-//! The two checksums the learner's formats use: XXH64 (the trajectory-chunk trailer: fast, 64
-//! bits; from `xxhash-rust`, as the checkpoints' checksum) and CRC-32C with TensorFlow's masking
-//! (the framing of TensorBoard's tfrecord event files, hand-written: one small table).
-
-/// XXH64 of `data` with `seed` (Yann Collet's xxHash, 64-bit variant).
-pub use xxhash_rust::xxh64::xxh64;
+//! CRC-32C with TensorFlow's masking (the framing of TensorBoard's tfrecord event files).
 
 const CRC32C_POLY: u32 = 0x82F6_3B78;
 
@@ -41,15 +36,6 @@ pub fn masked_crc32c(data: &[u8]) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Reference digests from the `xxhash` Python package (the C library).
-    #[test]
-    fn xxh64_matches_reference_vectors() {
-        assert_eq!(xxh64(b"", 0), 0xef46_db37_51d8_e999);
-        assert_eq!(xxh64(b"a", 0), 0xd24e_c4f1_a98c_6e5b);
-        assert_eq!(xxh64(b"abc", 0), 0x44bc_2cf5_ad77_0999);
-        assert_eq!(xxh64(b"cogmap chunk checksum test vector, more than 32 bytes long!", 0), 0xb975_f204_6aa3_951b);
-    }
 
     /// The check value of CRC-32C and the iSCSI test vector of RFC 3720 (32 zero bytes).
     #[test]

@@ -11,16 +11,17 @@
 use std::collections::{BTreeMap, BTreeSet};
 
 use candle_core::{Device, Tensor};
-use cogmap_models::checkpoint::{self, SaveOptions};
+use cogmap_models::checkpoint;
 use cogmap_models::loss::{A3cConfig, A3cLoss, a3c_loss};
-use cogmap_models::nets::{Model, NetError, Network, Policy, PolicyConfig};
+use cogmap_models::nets::{Model, NetError, Policy, PolicyConfig};
 use cogmap_models::optim::{LrSchedule, OptimError, Optimizer, RmsProp, RmsPropConfig, clip_grad_norm};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::chunk::{Chunk, ChunkBatch, ChunkError, ChunkHeader, EpisodeSummary};
 use crate::vtrace::{VtraceConfig, VtraceInput, action_log_probs, vtrace, vtrace_loss};
+use cogmap_rollout::chunk::{Chunk, ChunkBatch, ChunkError, ChunkHeader, EpisodeSummary};
+use cogmap_rollout::replica::{ReplicaError, WeightsSnapshot};
 
 /// Everything that shapes a learner (stored in its checkpoints).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -128,6 +129,15 @@ pub enum LearnerError {
     /// Weights or a checkpoint could not be encoded or were refused.
     #[error(transparent)]
     Checkpoint(#[from] Box<checkpoint::CheckpointError>),
+}
+
+impl From<ReplicaError> for LearnerError {
+    fn from(e: ReplicaError) -> Self {
+        match e {
+            ReplicaError::Net(e) => Self::Net(e),
+            ReplicaError::Checkpoint(e) => Self::Checkpoint(e),
+        }
+    }
 }
 
 impl From<checkpoint::CheckpointError> for LearnerError {
@@ -274,60 +284,6 @@ pub struct ApplyOutcome {
     pub broadcast_due: bool,
 }
 
-/// Versioned policy weights: safetensors bytes of the policy (the [`checkpoint`] format, without
-/// optimizer state), as the learner broadcasts them.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct WeightsSnapshot {
-    /// The weight version.
-    pub version: u64,
-    /// The encoded weights.
-    pub bytes: Vec<u8>,
-}
-
-/// An actor-side copy of the policy that takes weight snapshots and never goes back to an older
-/// version.
-pub struct PolicyReplica {
-    model: Model<Policy>,
-    version: Option<u64>,
-}
-
-impl PolicyReplica {
-    /// A replica with `seed`'s initial weights and no version yet.
-    pub fn new(cfg: &PolicyConfig, seed: u64, device: &Device) -> Result<Self, LearnerError> {
-        Ok(Self { model: Model::new(cfg, seed, device)?, version: None })
-    }
-
-    /// Loads `snapshot` if it is newer than the current weights: `Ok(true)` if loaded, `Ok(false)`
-    /// if it is not newer (ignored). A snapshot of another kind or configuration is refused and
-    /// changes nothing.
-    pub fn update(&mut self, snapshot: &WeightsSnapshot) -> Result<bool, LearnerError> {
-        if self.version.is_some_and(|v| snapshot.version <= v) {
-            return Ok(false);
-        }
-        let origin = format!("weights v{}", snapshot.version);
-        checkpoint::decode_into(
-            &snapshot.bytes,
-            &origin,
-            Policy::KIND,
-            &self.model.config_json()?,
-            self.model.varmap(),
-            None,
-        )?;
-        self.version = Some(snapshot.version);
-        Ok(true)
-    }
-
-    /// The version of the current weights (`None` before the first snapshot).
-    pub fn version(&self) -> Option<u64> {
-        self.version
-    }
-
-    /// The policy.
-    pub fn model(&self) -> &Model<Policy> {
-        &self.model
-    }
-}
-
 /// Remembers which (actor, incarnation, sequence) were applied, within bounds: per incarnation the
 /// newest `window` sequences (an older sequence than all of them, once the window is full, counts
 /// as seen), and at most `streams` incarnations (the least recently seen forgotten).
@@ -431,9 +387,7 @@ impl Learner {
 
     /// The current weights, encoded for broadcast.
     pub fn weights(&self) -> Result<WeightsSnapshot, LearnerError> {
-        let bytes =
-            checkpoint::encode(Policy::KIND, &self.model.config_json()?, self.model.varmap(), &SaveOptions::default())?;
-        Ok(WeightsSnapshot { version: self.version, bytes })
+        Ok(WeightsSnapshot::of(&self.model, self.version)?)
     }
 
     /// Switches V-trace correction on (`Some`) or off for the following updates; the rest of the
@@ -645,8 +599,8 @@ impl Learner {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::chunk::tests::synthetic;
     use cogmap_models::nets::PolicyVariant;
+    use cogmap_rollout::replica::PolicyReplica;
 
     pub(crate) fn tiny_config() -> LearnerConfig {
         LearnerConfig {
@@ -685,7 +639,7 @@ pub(crate) mod tests {
     }
 
     pub(crate) fn chunk(l: &Learner, seq: u64, seed: u64) -> Chunk {
-        let mut c = synthetic(&l.config().policy, 8, seed);
+        let mut c = Chunk::synthetic(&l.config().policy, 8, seed);
         c.header = ChunkHeader { actor_id: 1, incarnation: 7, sequence: seq, env_id: 0, weight_version: l.version() };
         c
     }
@@ -853,7 +807,7 @@ pub(crate) mod tests {
     fn chunks_of_different_lengths_make_separate_updates() {
         let mut l = Learner::new(LearnerConfig { broadcast_every: 4, ..tiny_config() }).unwrap();
         let a = chunk(&l, 0, 1);
-        let mut b = synthetic(&l.config().policy, 5, 2);
+        let mut b = Chunk::synthetic(&l.config().policy, 5, 2);
         b.header = ChunkHeader { sequence: 1, ..a.header };
         let out = l.apply(vec![a, b]).unwrap();
         assert_eq!(out.updates.len(), 2);

@@ -6,23 +6,16 @@
 //! and iceoryx2 adapters live in other crates and call this one.
 
 pub mod checkpoint;
-pub mod chunk;
-pub mod eval;
 pub mod evaluator;
 mod hash;
 pub mod learner;
 pub mod metrics;
-pub mod obs;
-pub mod predicted;
 pub mod prometheus;
 pub mod vtrace;
 
 pub use checkpoint::{CheckpointDir, Resumed};
-pub use chunk::{Chunk, ChunkBatch, ChunkBuilder, ChunkError, ChunkHeader, EpisodeSummary, Plane};
-pub use eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, evaluate_with};
 pub use evaluator::{EvalJob, EvalPoint, Evaluator, EvaluatorConfig};
-pub use learner::{ApplyOutcome, Counters, Learner, LearnerConfig, LearnerError, PolicyReplica, WeightsSnapshot};
+pub use learner::{ApplyOutcome, Counters, Learner, LearnerConfig, LearnerError};
 pub use metrics::{CsvWriter, EventWriter, JsonlWriter, Metrics, MetricsSnapshot};
-pub use predicted::{PredictError, Predictor, PredictorPaths};
 pub use prometheus::PrometheusServer;
 pub use vtrace::{VtraceConfig, vtrace};

@@ -514,8 +514,8 @@ pub fn unix_time() -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::chunk::EpisodeSummary;
     use crate::learner::{LossTerms, UpdateOutcome};
+    use cogmap_rollout::chunk::EpisodeSummary;
 
     fn update(lag_min: u64, lag_max: u64, lag_mean: f64, chunks: usize, total: f32) -> UpdateOutcome {
         UpdateOutcome {

@@ -6,7 +6,8 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 
 use cogmap_learner::prometheus::{PrometheusServer, parse};
-use cogmap_learner::{ApplyOutcome, Counters, EvalPoint, EvalReport, Metrics};
+use cogmap_learner::{ApplyOutcome, Counters, EvalPoint, Metrics};
+use cogmap_rollout::EvalReport;
 
 fn get(server: &PrometheusServer, path: &str) -> (String, String) {
     let mut s = TcpStream::connect(server.local_addr()).unwrap();

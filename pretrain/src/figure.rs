@@ -7,11 +7,11 @@
 use std::path::Path;
 
 use candle_core::Device;
+use cogmap_models::nets::{Network, Planner};
 use cogmap_sim::category::{Category, num_classes};
 use cogmap_sim::render::{Camera, Pose};
 use cogmap_sim::topdown::semantic_pyramid;
 use cogmap_sim::viz::{HouseMap, semantic_map_image, upscale};
-use cogmap_models::nets::{Network, Planner};
 use image::{Rgb, RgbImage};
 use serde_json::{Value, json};
 

@@ -5,14 +5,14 @@
 
 use candle_core::{Device, Tensor};
 use cogmap_dataset::{NUM_ACTIONS, PlannerSamples};
+use cogmap_models::loss::{class_cross_entropy, set_cross_entropy};
+use cogmap_models::nets::planner::{PlannerInput, PlannerOutput};
+use cogmap_models::nets::{Model, Planner, PlannerConfig, one_hot};
 use cogmap_sim::episode::Env;
 use cogmap_sim::nav::{Action, State};
 use cogmap_sim::render::Pose;
 use cogmap_sim::scene::Scene;
 use cogmap_sim::topdown::semantic_pyramid;
-use cogmap_models::loss::{class_cross_entropy, set_cross_entropy};
-use cogmap_models::nets::planner::{PlannerInput, PlannerOutput};
-use cogmap_models::nets::{Model, Planner, PlannerConfig, one_hot};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;

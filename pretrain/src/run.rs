@@ -13,9 +13,9 @@ use std::time::Instant;
 
 use candle_core::Device;
 use cogmap_dataset::{Dataset, DatasetSpec, Kind, SampleConfig, Samples, Split, sample_house};
-use cogmap_sim::render::Camera;
 use cogmap_models::checkpoint;
 use cogmap_models::nets::{Mapper, MapperConfig, Model, Planner, PlannerConfig, Segmenter, SegmenterConfig};
+use cogmap_sim::render::Camera;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 

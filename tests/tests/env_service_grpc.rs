@@ -6,13 +6,13 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use cogmap_sim::category::num_classes;
-use cogmap_sim::episode::EpisodeConfig;
 use cogmap_env_server::client::{ClientError, EnvClient, GrpcEnvClient};
 use cogmap_env_server::grpc::{ServerConfig, ServiceError, serve_grpc};
 use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolConfig};
 use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::env_service_client::EnvServiceClient;
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::EpisodeConfig;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 use tonic::Code;

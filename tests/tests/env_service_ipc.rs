@@ -13,9 +13,9 @@ use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use cogmap_sim::episode::EpisodeConfig;
 use cogmap_env_server::ipc::{ErrorCode, IpcEnvClient, IpcError, IpcServerConfig, serve_ipc_with};
 use cogmap_env_server::{ClientError, EnvClient, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig};
+use cogmap_sim::episode::EpisodeConfig;
 
 /// Upper bound for things that must happen "soon" (generous: the CI machine is loaded).
 const PATIENCE: Duration = Duration::from_secs(60);

@@ -21,15 +21,15 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Tensor};
+use cogmap_models::nets::mapper::FREE;
+use cogmap_models::nets::{Mapper, Model, NetError, Network, PolicyConfig, PolicyVariant, Segmenter};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::Env;
 use cogmap_sim::render::Frame;
-use cogmap_models::nets::mapper::FREE;
-use cogmap_models::nets::{Mapper, Model, NetError, Network, PolicyConfig, PolicyVariant, Segmenter};
 use serde::{Deserialize, Serialize};
 
-use crate::hash::xxh64;
 use crate::obs::ObsSpec;
+use xxhash_rust::xxh64::xxh64;
 
 /// Predictions a [`Predictor`] remembers by default: the states of a few houses (setting 2 trains
 /// in 4). About 5 KB each at the thesis's sizes, so about 340 MB when full.
@@ -592,10 +592,10 @@ mod tests {
 #[cfg(test)]
 mod load_tests {
     use super::*;
+    use cogmap_models::nets::{MapperConfig, SegmenterConfig};
     use cogmap_sim::episode::{EpisodeConfig, World};
     use cogmap_sim::procgen::{Split, generate_split};
     use cogmap_sim::render::Camera;
-    use cogmap_models::nets::{MapperConfig, SegmenterConfig};
     use std::sync::Arc;
 
     fn policy() -> PolicyConfig {

@@ -7,22 +7,22 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use cogmap_link::grpc::{
+use cogmap_transport::grpc::{
     GrpcChunkSink, GrpcServerConfig, GrpcSinkConfig, GrpcWeightPublisher, GrpcWeightSource, serve_grpc,
 };
-use cogmap_link::ipc::{
+use cogmap_transport::ipc::{
     ACK_MALFORMED, IpcChunkServer, IpcChunkSink, IpcServerConfig, IpcSinkConfig, IpcWeightConfig, IpcWeightPublisher,
     IpcWeightSource,
 };
-use cogmap_link::{
-    Bytes, Chunk, ChunkQueue, ChunkSink, ChunkSource, LinkError, Reconnect, WeightPublisher, WeightSource,
+use cogmap_transport::{
+    Bytes, Chunk, ChunkQueue, ChunkSink, ChunkSource, Reconnect, TransportError, WeightPublisher, WeightSource,
 };
 
 const DEADLINE: Duration = Duration::from_secs(30);
 
 fn unique(name: &str) -> String {
     static N: AtomicU64 = AtomicU64::new(0);
-    format!("cogmap-link-test-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+    format!("cogmap-transport-test-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
 }
 
 fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
@@ -36,7 +36,7 @@ fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
 /// Seeded payloads of varied sizes (empty, odd, >4 MiB).
 fn payloads() -> Vec<Vec<u8>> {
     let sizes = [0usize, 1, 7, 4096, 65_536, 1 << 20, (4 << 20) + 13, 300];
-    sizes.iter().enumerate().map(|(k, &n)| cogmap_link::bench::payload(n, 100 + k as u64).to_vec()).collect()
+    sizes.iter().enumerate().map(|(k, &n)| cogmap_transport::bench::payload(n, 100 + k as u64).to_vec()).collect()
 }
 
 fn recv_n(queue: &ChunkQueue, n: usize) -> Vec<Chunk> {
@@ -66,7 +66,7 @@ struct GrpcLearner {
     addr: String,
     weights: GrpcWeightPublisher,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<Result<(), LinkError>>>,
+    thread: Option<std::thread::JoinHandle<Result<(), TransportError>>>,
 }
 
 impl GrpcLearner {
@@ -178,7 +178,7 @@ fn many_actors_into_one_queue() {
             s.spawn(move || {
                 let mut sink = ipc_sink(&name, actor, 2);
                 for k in 0..per_actor {
-                    sink.send(k, &cogmap_link::bench::payload(1000 + k as usize, actor * 1000 + k)).unwrap();
+                    sink.send(k, &cogmap_transport::bench::payload(1000 + k as usize, actor * 1000 + k)).unwrap();
                 }
                 sink.flush().unwrap();
             });
@@ -187,7 +187,7 @@ fn many_actors_into_one_queue() {
         s.spawn(move || {
             let mut sink = grpc_sink(&addr, 3, 2);
             for k in 0..per_actor {
-                sink.send(k, &cogmap_link::bench::payload(1000 + k as usize, 3000 + k)).unwrap();
+                sink.send(k, &cogmap_transport::bench::payload(1000 + k as usize, 3000 + k)).unwrap();
             }
             sink.flush().unwrap();
         });
@@ -197,7 +197,7 @@ fn many_actors_into_one_queue() {
             let a = c.header.actor_id as usize;
             assert_eq!(c.header.seq, next[a], "actor {a} in order");
             let k = next[a];
-            assert!(c.payload == cogmap_link::bench::payload(1000 + k as usize, a as u64 * 1000 + k));
+            assert!(c.payload == cogmap_transport::bench::payload(1000 + k as usize, a as u64 * 1000 + k));
             next[a] += 1;
         }
         assert_eq!(next, [per_actor; 4]);
@@ -213,7 +213,7 @@ fn backpressure(sink: impl ChunkSink + Send + 'static, queue: Arc<ChunkQueue>, w
     let mut sink = sink;
     let sender = std::thread::spawn(move || {
         for k in 0..total {
-            sink.send(0, &cogmap_link::bench::payload(50_000, k)).unwrap();
+            sink.send(0, &cogmap_transport::bench::payload(50_000, k)).unwrap();
             r.store(k + 1, Ordering::SeqCst);
         }
         sink.flush().unwrap();
@@ -232,7 +232,7 @@ fn backpressure(sink: impl ChunkSink + Send + 'static, queue: Arc<ChunkQueue>, w
     sender.join().unwrap();
     for (k, c) in got.iter().enumerate() {
         assert_eq!(c.header.seq, k as u64);
-        assert!(c.payload == cogmap_link::bench::payload(50_000, k as u64));
+        assert!(c.payload == cogmap_transport::bench::payload(50_000, k as u64));
     }
 }
 
@@ -263,7 +263,7 @@ fn ipc_actor_reconnects_when_the_learner_comes_back() {
     server.stop().unwrap();
     // the learner is gone: the next chunk is reported lost, never half-delivered
     match sink.send(0, b"lost") {
-        Err(LinkError::Disconnected { lost, .. }) => assert!(lost >= 1),
+        Err(TransportError::Disconnected { lost, .. }) => assert!(lost >= 1),
         other => panic!("expected a disconnect, got {other:?}"),
     }
     assert!(!sink.is_connected());
@@ -296,7 +296,7 @@ fn grpc_actor_reconnects_when_the_learner_comes_back() {
     // the first send may still go into the stream; its flush sees the learner gone
     match sink.send(0, b"maybe lost").and_then(|_| sink.flush()) {
         Ok(()) => panic!("acknowledged by a stopped learner"),
-        Err(LinkError::Disconnected { .. }) => {}
+        Err(TransportError::Disconnected { .. }) => {}
         Err(e) => panic!("expected a disconnect, got {e}"),
     }
     let queue2 = ChunkQueue::new(4);
@@ -321,12 +321,12 @@ fn oversized_and_malformed_chunks_are_refused() {
     let config = IpcServerConfig { max_chunk_bytes: 1000, ..Default::default() };
     let _server = IpcChunkServer::start(&name, queue.clone(), config).unwrap();
     let mut small = IpcChunkSink::new(&name, IpcSinkConfig { max_chunk_bytes: 10, ..Default::default() }).unwrap();
-    assert!(matches!(small.send(0, &[0; 11]), Err(LinkError::TooLarge { len: 11, max: 10 })));
+    assert!(matches!(small.send(0, &[0; 11]), Err(TransportError::TooLarge { len: 11, max: 10 })));
     // learner-side limit: the learner refuses it, and goes on with the next chunk
     let mut sink = ipc_sink(&name, 1, 2);
     sink.send(0, &[1; 2000]).unwrap();
     match sink.flush() {
-        Err(LinkError::Refused { seq: 0, reason }) => assert!(reason.contains("limit"), "{reason}"),
+        Err(TransportError::Refused { seq: 0, reason }) => assert!(reason.contains("limit"), "{reason}"),
         other => panic!("expected a refusal, got {other:?}"),
     }
     sink.send(0, &[2; 1000]).unwrap();
@@ -361,7 +361,7 @@ fn oversized_and_malformed_chunks_are_refused() {
     let learner = GrpcLearner::start(gqueue.clone(), config, "127.0.0.1:0");
     let mut gsink = grpc_sink(&learner.addr, 1, 2);
     // the sink learns the learner's limit from Info
-    assert!(matches!(gsink.send(0, &[0; 1001]), Err(LinkError::TooLarge { len: 1001, max: 1000 })));
+    assert!(matches!(gsink.send(0, &[0; 1001]), Err(TransportError::TooLarge { len: 1001, max: 1000 })));
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let addr = format!("http://{}", learner.addr);
     let status_of = |msg: cogmap_proto::v1::ChunkMessage| {
@@ -391,10 +391,10 @@ fn oversized_and_malformed_chunks_are_refused() {
 fn ipc_weights_are_newest_wins_and_never_go_back() {
     let name = unique("weights");
     let mut publisher = IpcWeightPublisher::create(&name, 0, IpcWeightConfig::default()).unwrap();
-    let big = cogmap_link::bench::payload(9 << 20, 1).to_vec();
+    let big = cogmap_transport::bench::payload(9 << 20, 1).to_vec();
     publisher.publish(1, b"one").unwrap();
     publisher.publish(2, &big).unwrap();
-    assert!(matches!(publisher.publish(2, b"again"), Err(LinkError::StaleVersion { version: 2, current: 2 })));
+    assert!(matches!(publisher.publish(2, b"again"), Err(TransportError::StaleVersion { version: 2, current: 2 })));
     // a late subscriber gets the current weights (history), not the older ones
     let mut source = IpcWeightSource::new(&name, 0, fast_reconnect()).unwrap();
     let mut got = None;
@@ -414,7 +414,7 @@ fn ipc_weights_are_newest_wins_and_never_go_back() {
         got = source.latest().unwrap();
         got.is_some()
     });
-    assert_eq!(got.unwrap(), cogmap_link::Weights { version: 4, data: Bytes::from_static(b"four") });
+    assert_eq!(got.unwrap(), cogmap_transport::Weights { version: 4, data: Bytes::from_static(b"four") });
     // a source that already holds a newer version ignores older ones
     let mut ahead = IpcWeightSource::new(&name, 10, fast_reconnect()).unwrap();
     std::thread::sleep(Duration::from_millis(100));
@@ -441,13 +441,13 @@ fn ipc_weight_source_may_start_before_the_learner() {
 #[test]
 fn grpc_weights_are_newest_wins_and_larger_than_4_mib() {
     let mut learner = GrpcLearner::start(ChunkQueue::new(1), GrpcServerConfig::default(), "127.0.0.1:0");
-    let big = cogmap_link::bench::payload(9 << 20, 2).to_vec();
+    let big = cogmap_transport::bench::payload(9 << 20, 2).to_vec();
     let mut source = GrpcWeightSource::new(&learner.addr, 1, 0, fast_reconnect(), 64 << 20).unwrap();
     wait_until("the weights stream is open", || source.is_connected());
     assert!(source.latest().unwrap().is_none());
     learner.weights.publish(1, b"one").unwrap();
     learner.weights.publish(2, &big).unwrap();
-    assert!(matches!(learner.weights.publish(1, b"x"), Err(LinkError::StaleVersion { .. })));
+    assert!(matches!(learner.weights.publish(1, b"x"), Err(TransportError::StaleVersion { .. })));
     let mut got = None;
     wait_until("version 2 arrives", || {
         got = source.latest().unwrap();

@@ -58,9 +58,9 @@ use crate::pool::BufferPool;
 use crate::queue::PushError;
 use crate::{
     Bytes, CHUNK_HEADER_LEN, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES,
-    LinkError, Reconnect, WeightPublisher, WeightSource, Weights,
+    Reconnect, TransportError, WeightPublisher, WeightSource, Weights,
 };
-use cogmap_handoff::HandoffCopier;
+use cogmap_shm::HandoffCopier;
 
 /// The iceoryx2 flavour of every port here (thread-safe, so ports are `Send`).
 type Svc = ipc_threadsafe::Service;
@@ -90,8 +90,8 @@ const WAIT_SLICE: Duration = Duration::from_millis(20);
 /// How often a waiting actor checks whether the learner still exists.
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 
-fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> LinkError {
-    move |e| LinkError::Iceoryx(format!("{what}: {e:?}"))
+fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> TransportError {
+    move |e| TransportError::Iceoryx(format!("{what}: {e:?}"))
 }
 
 struct Names {
@@ -102,8 +102,8 @@ struct Names {
 }
 
 impl Names {
-    fn new(name: &str) -> Result<Names, LinkError> {
-        let make = |n: String| ServiceName::new(&n).map_err(|_| LinkError::InvalidName(name.to_string()));
+    fn new(name: &str) -> Result<Names, TransportError> {
+        let make = |n: String| ServiceName::new(&n).map_err(|_| TransportError::InvalidName(name.to_string()));
         Ok(Names {
             chunks: make(format!("{name}/chunks"))?,
             wake_learner: make(format!("{name}/chunks/wake-learner"))?,
@@ -113,7 +113,7 @@ impl Names {
     }
 }
 
-fn new_node() -> Result<Node<Svc>, LinkError> {
+fn new_node() -> Result<Node<Svc>, TransportError> {
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
@@ -236,7 +236,7 @@ impl Default for IpcServerConfig {
 pub struct IpcChunkServer {
     name: String,
     shutdown: Arc<AtomicBool>,
-    thread: Option<JoinHandle<Result<(), LinkError>>>,
+    thread: Option<JoinHandle<Result<(), TransportError>>>,
 }
 
 impl std::fmt::Debug for IpcChunkServer {
@@ -248,16 +248,20 @@ impl std::fmt::Debug for IpcChunkServer {
 impl IpcChunkServer {
     /// Serves `NAME/chunks` into `queue`; returns once the services are up. Fails if another
     /// learner serves the name.
-    pub fn start(name: &str, queue: Arc<ChunkQueue>, config: IpcServerConfig) -> Result<IpcChunkServer, LinkError> {
+    pub fn start(
+        name: &str,
+        queue: Arc<ChunkQueue>,
+        config: IpcServerConfig,
+    ) -> Result<IpcChunkServer, TransportError> {
         let names = Names::new(name)?;
         let shutdown = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let stop = shutdown.clone();
         let service = name.to_string();
         let thread = std::thread::Builder::new()
-            .name("link-ipc-intake".into())
+            .name("transport-ipc-intake".into())
             .spawn(move || serve(&service, &names, &queue, &config, &stop, ready_tx))
-            .map_err(|e| LinkError::Iceoryx(format!("spawn the intake thread: {e}")))?;
+            .map_err(|e| TransportError::Iceoryx(format!("spawn the intake thread: {e}")))?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(IpcChunkServer { name: name.to_string(), shutdown, thread: Some(thread) }),
             Ok(Err(e)) => {
@@ -266,7 +270,7 @@ impl IpcChunkServer {
             }
             Err(_) => match thread.join() {
                 Ok(Err(e)) => Err(e),
-                _ => Err(LinkError::Iceoryx("the intake thread died while starting".into())),
+                _ => Err(TransportError::Iceoryx("the intake thread died while starting".into())),
             },
         }
     }
@@ -277,15 +281,15 @@ impl IpcChunkServer {
     }
 
     /// Stops the intake and returns its result.
-    pub fn stop(mut self) -> Result<(), LinkError> {
+    pub fn stop(mut self) -> Result<(), TransportError> {
         self.stop_inner()
     }
 
-    fn stop_inner(&mut self) -> Result<(), LinkError> {
+    fn stop_inner(&mut self) -> Result<(), TransportError> {
         self.shutdown.store(true, Ordering::Release);
         match self.thread.take().map(JoinHandle::join) {
             Some(Ok(r)) => r,
-            Some(Err(_)) => Err(LinkError::Iceoryx("the intake thread panicked".into())),
+            Some(Err(_)) => Err(TransportError::Iceoryx("the intake thread panicked".into())),
             None => Ok(()),
         }
     }
@@ -307,7 +311,7 @@ struct ServerPorts {
     node: Node<Svc>,
 }
 
-fn open_server(names: &Names, config: &IpcServerConfig) -> Result<ServerPorts, LinkError> {
+fn open_server(names: &Names, config: &IpcServerConfig) -> Result<ServerPorts, TransportError> {
     let actors = config.max_actors.max(1);
     let node = new_node()?;
     let rr: ChunkRr = node
@@ -361,8 +365,8 @@ fn serve(
     queue: &ChunkQueue,
     config: &IpcServerConfig,
     shutdown: &AtomicBool,
-    ready: std::sync::mpsc::Sender<Result<(), LinkError>>,
-) -> Result<(), LinkError> {
+    ready: std::sync::mpsc::Sender<Result<(), TransportError>>,
+) -> Result<(), TransportError> {
     let ports = match open_server(names, config) {
         Ok(p) => p,
         Err(e) => {
@@ -508,7 +512,7 @@ impl std::fmt::Debug for IpcChunkSink {
 
 impl IpcChunkSink {
     /// A sink for the learner serving `name`; connects on the first `send`.
-    pub fn new(name: &str, config: IpcSinkConfig) -> Result<IpcChunkSink, LinkError> {
+    pub fn new(name: &str, config: IpcSinkConfig) -> Result<IpcChunkSink, TransportError> {
         Ok(IpcChunkSink {
             name: name.to_string(),
             names: Names::new(name)?,
@@ -521,7 +525,7 @@ impl IpcChunkSink {
     }
 
     /// A sink connected now; `NoPeer` when no learner serves `name`.
-    pub fn connect(name: &str, config: IpcSinkConfig) -> Result<IpcChunkSink, LinkError> {
+    pub fn connect(name: &str, config: IpcSinkConfig) -> Result<IpcChunkSink, TransportError> {
         let mut sink = IpcChunkSink::new(name, config)?;
         sink.conn = Some(sink.open()?);
         Ok(sink)
@@ -547,13 +551,13 @@ impl IpcChunkSink {
         self.latencies.as_mut().map(std::mem::take).unwrap_or_default()
     }
 
-    fn open(&self) -> Result<SinkConn, LinkError> {
-        let no_peer = || LinkError::NoPeer(format!("ipc:{}", self.name));
+    fn open(&self) -> Result<SinkConn, TransportError> {
+        let no_peer = || TransportError::NoPeer(format!("ipc:{}", self.name));
         let node = new_node()?;
         let rr: ChunkRr =
             node.service_builder(&self.names.chunks).request_response::<[u8], u64>().open().map_err(|e| match e {
                 RequestResponseOpenError::DoesNotExist => no_peer(),
-                other => LinkError::Iceoryx(format!("open the chunk service: {other:?}")),
+                other => TransportError::Iceoryx(format!("open the chunk service: {other:?}")),
             })?;
         if rr.dynamic_config().number_of_servers() == 0 {
             return Err(no_peer());
@@ -594,9 +598,10 @@ impl IpcChunkSink {
         })
     }
 
-    fn ensure_connected(&mut self) -> Result<(), LinkError> {
+    fn ensure_connected(&mut self) -> Result<(), TransportError> {
         if self.conn.is_none() {
-            let conn = self.config.reconnect.retry_blocking(|| self.open(), |e| matches!(e, LinkError::NoPeer(_)))?;
+            let conn =
+                self.config.reconnect.retry_blocking(|| self.open(), |e| matches!(e, TransportError::NoPeer(_)))?;
             tracing::info!(service = self.name, "connected to the learner");
             self.conn = Some(conn);
         }
@@ -604,14 +609,14 @@ impl IpcChunkSink {
     }
 
     /// Drops the connection after a failure and reports the chunks in flight as lost.
-    fn disconnect(&mut self, extra_lost: usize) -> LinkError {
+    fn disconnect(&mut self, extra_lost: usize) -> TransportError {
         let lost = self.conn.take().map_or(0, |c| c.pending.len()) + extra_lost;
         tracing::warn!(service = self.name, lost, "the learner went away");
-        LinkError::Disconnected { addr: format!("ipc:{}", self.name), lost }
+        TransportError::Disconnected { addr: format!("ipc:{}", self.name), lost }
     }
 
     /// Takes every acknowledgement that arrived; with `block`, waits for at least the oldest.
-    fn reap(&mut self, block: bool) -> Result<(), LinkError> {
+    fn reap(&mut self, block: bool) -> Result<(), TransportError> {
         let spin = self.config.spin;
         let Some(conn) = self.conn.as_mut() else { return Ok(()) };
         let mut waited_for_one = !block;
@@ -634,7 +639,7 @@ impl IpcChunkSink {
                 }
                 waited_for_one = true;
                 if code != ACK_ACCEPTED {
-                    return Err(LinkError::Refused { seq, reason: ack_reason(code).to_string() });
+                    return Err(TransportError::Refused { seq, reason: ack_reason(code).to_string() });
                 }
                 continue;
             }
@@ -675,9 +680,9 @@ impl Drop for IpcChunkSink {
 }
 
 impl ChunkSink for IpcChunkSink {
-    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, LinkError> {
+    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, TransportError> {
         if payload.len() > self.config.max_chunk_bytes {
-            return Err(LinkError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
+            return Err(TransportError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
         }
         self.ensure_connected()?;
         self.reap(false)?;
@@ -718,7 +723,7 @@ impl ChunkSink for IpcChunkSink {
         Ok(seq)
     }
 
-    fn flush(&mut self) -> Result<(), LinkError> {
+    fn flush(&mut self) -> Result<(), TransportError> {
         while self.conn.as_ref().is_some_and(|c| !c.pending.is_empty()) {
             self.reap(true)?;
         }
@@ -755,7 +760,7 @@ fn open_weights(
     node: &Node<Svc>,
     name: &ServiceName,
     max_actors: usize,
-) -> Result<PubSubFactory<Svc, [u8], ()>, LinkError> {
+) -> Result<PubSubFactory<Svc, [u8], ()>, TransportError> {
     node.service_builder(name)
         .publish_subscribe::<[u8]>()
         .enable_safe_overflow(true)
@@ -790,7 +795,7 @@ impl std::fmt::Debug for IpcWeightPublisher {
 
 impl IpcWeightPublisher {
     /// Publishes on `NAME/weights`, starting after version `version` (0 for a fresh learner).
-    pub fn create(name: &str, version: u64, config: IpcWeightConfig) -> Result<IpcWeightPublisher, LinkError> {
+    pub fn create(name: &str, version: u64, config: IpcWeightConfig) -> Result<IpcWeightPublisher, TransportError> {
         let names = Names::new(name)?;
         let node = new_node()?;
         let factory = open_weights(&node, &names.weights, config.max_actors)?;
@@ -805,7 +810,7 @@ impl IpcWeightPublisher {
         let stop = Arc::new(AtomicBool::new(false));
         let (p, s, every) = (publisher.clone(), stop.clone(), config.refresh);
         let refresher = std::thread::Builder::new()
-            .name("link-ipc-weights".into())
+            .name("transport-ipc-weights".into())
             .spawn(move || {
                 while !s.load(Ordering::Acquire) {
                     std::thread::sleep(every);
@@ -816,7 +821,7 @@ impl IpcWeightPublisher {
                     }
                 }
             })
-            .map_err(|e| LinkError::Iceoryx(format!("spawn the weights refresher: {e}")))?;
+            .map_err(|e| TransportError::Iceoryx(format!("spawn the weights refresher: {e}")))?;
         Ok(IpcWeightPublisher {
             name: name.to_string(),
             publisher,
@@ -840,11 +845,12 @@ impl Drop for IpcWeightPublisher {
 }
 
 impl WeightPublisher for IpcWeightPublisher {
-    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), LinkError> {
+    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), TransportError> {
         if version <= self.version {
-            return Err(LinkError::StaleVersion { version, current: self.version });
+            return Err(TransportError::StaleVersion { version, current: self.version });
         }
-        let publisher = self.publisher.lock().map_err(|_| LinkError::Iceoryx("weights publisher poisoned".into()))?;
+        let publisher =
+            self.publisher.lock().map_err(|_| TransportError::Iceoryx("weights publisher poisoned".into()))?;
         let mut sample =
             publisher.loan_slice_uninit(WEIGHTS_HEADER_LEN + data.len()).map_err(ice("loan weights memory"))?;
         let buf = sample.payload_mut();
@@ -866,13 +872,13 @@ impl WeightPublisher for IpcWeightPublisher {
 }
 
 /// Splits a weights sample into its version and data.
-pub fn parse_weights(sample: &[u8]) -> Result<(u64, &[u8]), LinkError> {
+pub fn parse_weights(sample: &[u8]) -> Result<(u64, &[u8]), TransportError> {
     if sample.len() < WEIGHTS_HEADER_LEN {
-        return Err(LinkError::Malformed(format!("{} bytes cannot hold a weights header", sample.len())));
+        return Err(TransportError::Malformed(format!("{} bytes cannot hold a weights header", sample.len())));
     }
     let magic = u32::from_le_bytes([sample[0], sample[1], sample[2], sample[3]]);
     if magic != WEIGHTS_MAGIC {
-        return Err(LinkError::Malformed(format!("bad weights magic {magic:#010x}")));
+        return Err(TransportError::Malformed(format!("bad weights magic {magic:#010x}")));
     }
     let mut v = [0u8; 8];
     v.copy_from_slice(&sample[8..16]);
@@ -905,7 +911,7 @@ impl std::fmt::Debug for IpcWeightSource {
 
 impl IpcWeightSource {
     /// A source for the weights of the learner serving `name`, holding `version` already.
-    pub fn new(name: &str, version: u64, reconnect: Reconnect) -> Result<IpcWeightSource, LinkError> {
+    pub fn new(name: &str, version: u64, reconnect: Reconnect) -> Result<IpcWeightSource, TransportError> {
         let mut source = IpcWeightSource {
             name: name.to_string(),
             names: Names::new(name)?,
@@ -925,12 +931,12 @@ impl IpcWeightSource {
     }
 
     fn try_open(&mut self) {
-        let attempt = || -> Result<WeightConn, LinkError> {
+        let attempt = || -> Result<WeightConn, TransportError> {
             let node = new_node()?;
             let factory =
                 node.service_builder(&self.names.weights).publish_subscribe::<[u8]>().open().map_err(|e| match e {
-                    PublishSubscribeOpenError::DoesNotExist => LinkError::NoPeer(format!("ipc:{}", self.name)),
-                    other => LinkError::Iceoryx(format!("open the weights service: {other:?}")),
+                    PublishSubscribeOpenError::DoesNotExist => TransportError::NoPeer(format!("ipc:{}", self.name)),
+                    other => TransportError::Iceoryx(format!("open the weights service: {other:?}")),
                 })?;
             let subscriber = factory
                 .subscriber_builder()
@@ -953,7 +959,7 @@ impl IpcWeightSource {
 }
 
 impl WeightSource for IpcWeightSource {
-    fn latest(&mut self) -> Result<Option<Weights>, LinkError> {
+    fn latest(&mut self) -> Result<Option<Weights>, TransportError> {
         if self.conn.is_none() && Instant::now() >= self.next_attempt {
             self.try_open();
         }

@@ -10,12 +10,12 @@
 use std::sync::Arc;
 
 use candle_core::Device;
+use cogmap_models::nets::{Model, Policy, PolicyConfig};
 use cogmap_sim::episode::{EnvError, EpisodeConfig, TargetSet, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
 use cogmap_sim::render::Camera;
 use cogmap_sim::{episode::Env, episode::GoalKind};
-use cogmap_models::nets::{Model, Policy, PolicyConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use crate::grpc::{GrpcChunkSink, GrpcServerConfig, GrpcWeightPublisher, serve_grpc};
 use crate::ipc::{IpcChunkServer, IpcChunkSink, IpcServerConfig};
-use crate::{Bytes, ChunkQueue, ChunkSink, ChunkSource, LinkError, percentile};
+use crate::{Bytes, ChunkQueue, ChunkSink, ChunkSource, TransportError, percentile};
 
 /// Which transport a measurement uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -78,7 +78,7 @@ pub fn run_learner(
     queue_capacity: usize,
     ready: impl FnOnce(&str),
     wait: impl FnOnce(),
-) -> Result<Drained, LinkError> {
+) -> Result<Drained, TransportError> {
     let queue = ChunkQueue::new(queue_capacity);
     let stop = Arc::new(AtomicBool::new(false));
     let drainer = drain(queue.clone(), stop.clone());
@@ -95,11 +95,11 @@ pub fn run_learner(
                 .worker_threads(2)
                 .enable_all()
                 .build()
-                .map_err(|e| LinkError::Grpc(format!("start the runtime: {e}")))?;
+                .map_err(|e| TransportError::Grpc(format!("start the runtime: {e}")))?;
             let listener = rt
                 .block_on(tokio::net::TcpListener::bind(endpoint))
-                .map_err(|e| LinkError::Grpc(format!("bind {endpoint}: {e}")))?;
-            let addr = listener.local_addr().map_err(|e| LinkError::Grpc(format!("local address: {e}")))?;
+                .map_err(|e| TransportError::Grpc(format!("bind {endpoint}: {e}")))?;
+            let addr = listener.local_addr().map_err(|e| TransportError::Grpc(format!("local address: {e}")))?;
             let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
             let weights = GrpcWeightPublisher::new(0);
             let config = GrpcServerConfig { window: u32::try_from(window).unwrap_or(u32::MAX), ..Default::default() };
@@ -113,17 +113,17 @@ pub fn run_learner(
             ready(&addr.to_string());
             wait();
             let _ = stop_tx.send(());
-            rt.block_on(server).map_err(|e| LinkError::Grpc(format!("server task: {e}")))??;
+            rt.block_on(server).map_err(|e| TransportError::Grpc(format!("server task: {e}")))??;
         }
     }
     stop.store(true, Ordering::Release);
-    drainer.join().map_err(|_| LinkError::Grpc("the draining thread panicked".into()))
+    drainer.join().map_err(|_| TransportError::Grpc("the draining thread panicked".into()))
 }
 
 /// A chunk sink the benchmark can time.
 pub trait BenchSink: ChunkSink {
     /// Sends `payload` the cheapest way the transport allows.
-    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, LinkError>;
+    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, TransportError>;
     /// Starts or stops recording send-to-acknowledgement times.
     fn record(&mut self, on: bool);
     /// The times recorded since the last call.
@@ -131,7 +131,7 @@ pub trait BenchSink: ChunkSink {
 }
 
 impl BenchSink for IpcChunkSink {
-    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, LinkError> {
+    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, TransportError> {
         self.send(0, payload)
     }
 
@@ -145,7 +145,7 @@ impl BenchSink for IpcChunkSink {
 }
 
 impl BenchSink for GrpcChunkSink {
-    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, LinkError> {
+    fn send_payload(&mut self, payload: &Bytes) -> Result<u64, TransportError> {
         self.send_bytes(0, payload.clone())
     }
 
@@ -209,7 +209,7 @@ pub fn measure(
     chunk_bytes: usize,
     seconds: f64,
     rtt_samples: usize,
-) -> Result<(Figures, u64), LinkError> {
+) -> Result<(Figures, u64), TransportError> {
     let data = payload(chunk_bytes, chunk_bytes as u64);
     let mut sent_bytes = 0u64;
     let warm = Instant::now();

@@ -70,7 +70,7 @@ pub struct Weights {
 
 /// Why a channel operation failed.
 #[derive(Debug, thiserror::Error)]
-pub enum LinkError {
+pub enum TransportError {
     /// No learner is serving the service or address (never started, or gone for longer than the
     /// reconnect budget).
     #[error("no learner at {0}")]
@@ -132,15 +132,15 @@ pub trait ChunkSink {
     /// Blocks while the window of unacknowledged chunks is full (the learner's queue is full or the
     /// learner is slow), and reconnects first if the connection was lost. `Ok` means the chunk is
     /// in flight; its acknowledgement is awaited by later calls or by [`ChunkSink::flush`].
-    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, LinkError>;
+    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, TransportError>;
 
     /// `send` for a payload that is already `Bytes` (gRPC sends it without a copy).
-    fn send_bytes(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, LinkError> {
+    fn send_bytes(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, TransportError> {
         self.send(weight_version, &payload)
     }
 
     /// Waits until every chunk sent so far is acknowledged.
-    fn flush(&mut self) -> Result<(), LinkError>;
+    fn flush(&mut self) -> Result<(), TransportError>;
 
     /// Chunks sent and not yet acknowledged.
     fn in_flight(&self) -> usize;
@@ -150,7 +150,7 @@ pub trait ChunkSink {
 pub trait ChunkSource {
     /// The next chunk, waiting at most `timeout`; `Ok(None)` when none arrived in time,
     /// `Err(Closed)` once the queue is closed and empty.
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, LinkError>;
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError>;
     /// The next chunk if one is waiting.
     fn try_recv(&self) -> Option<Chunk>;
     /// Chunks waiting.
@@ -164,7 +164,7 @@ pub trait ChunkSource {
 /// The learner's end of the weight broadcast.
 pub trait WeightPublisher {
     /// Publishes weights `version` (must be newer than every earlier one).
-    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), LinkError>;
+    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), TransportError>;
     /// The newest version published (0 before the first).
     fn version(&self) -> u64;
 }
@@ -174,7 +174,7 @@ pub trait WeightSource {
     /// The newest weights that arrived, if newer than [`WeightSource::version`]; never blocks.
     /// A transport that lost its connection tries to reconnect here (with backoff, without
     /// waiting).
-    fn latest(&mut self) -> Result<Option<Weights>, LinkError>;
+    fn latest(&mut self) -> Result<Option<Weights>, TransportError>;
     /// The version of the newest weights handed out (or the starting version).
     fn version(&self) -> u64;
 }
@@ -215,9 +215,9 @@ impl Reconnect {
     /// `give_up_after` passed (then the last error).
     pub fn retry_blocking<T>(
         &self,
-        mut attempt: impl FnMut() -> Result<T, LinkError>,
-        retry: impl Fn(&LinkError) -> bool,
-    ) -> Result<T, LinkError> {
+        mut attempt: impl FnMut() -> Result<T, TransportError>,
+        retry: impl Fn(&TransportError) -> bool,
+    ) -> Result<T, TransportError> {
         let start = std::time::Instant::now();
         let mut delays = self.delays();
         loop {

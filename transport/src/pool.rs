@@ -9,7 +9,7 @@
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::Bytes;
-use cogmap_handoff::HandoffCopier;
+use cogmap_shm::HandoffCopier;
 
 /// A bounded stack of reusable buffers. When it is empty a buffer is allocated; when it is full a
 /// returned buffer is freed, so it never holds more than `max_idle` buffers.

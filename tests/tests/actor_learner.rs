@@ -1,15 +1,81 @@
-//! A small end-to-end run without a transport: one actor feeding the learner in process, with
-//! fixed seeds, then the sampled policy against the random one on the training house.
+//! The actor and the learner together, in one process and without a transport: the actor's
+//! chunks are what the learner accepts, the learner's broadcasts are what the actor follows, and a
+//! short fixed-seed run learns.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::sync::Arc;
+
 use cogmap_actor::{Actor, ActorConfig, make_envs};
-use cogmap_sim::episode::EpisodeConfig;
-use cogmap_sim::procgen::Split;
-use cogmap_learner::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
-use cogmap_learner::obs::ObsSpec;
 use cogmap_learner::{Learner, LearnerConfig};
-use cogmap_models::nets::PolicyConfig;
+use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_models::optim::LrSchedule;
+use cogmap_rollout::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
+use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::{Chunk, WeightsSnapshot};
+use cogmap_sim::episode::{EpisodeConfig, World};
+use cogmap_sim::procgen::{Split, generate_split};
+use cogmap_transport::{TransportError, WeightSource, Weights};
+
+/// Hands out one set of weights, as a broadcast would bring them.
+struct OneShot(Option<Weights>);
+
+impl OneShot {
+    fn of(w: WeightsSnapshot) -> Self {
+        Self(Some(Weights { version: w.version, data: w.bytes.into() }))
+    }
+}
+
+impl WeightSource for OneShot {
+    fn latest(&mut self) -> Result<Option<Weights>, TransportError> {
+        Ok(self.0.take())
+    }
+    fn version(&self) -> u64 {
+        0
+    }
+}
+
+#[test]
+fn the_learner_accepts_the_actors_chunks_once_and_the_actor_follows_its_weights() {
+    let policy = PolicyConfig::tiny(PolicyVariant::Ours);
+    let steps = 8;
+    let lcfg = LearnerConfig { policy: policy.clone(), seed: 5, max_chunk_steps: steps, ..LearnerConfig::default() };
+    let mut learner = Learner::new(lcfg).unwrap();
+    let world = Arc::new(World::new(generate_split(Split::Train, 0).unwrap()).unwrap());
+    let episode = EpisodeConfig { max_steps: 12, ..EpisodeConfig::default() };
+    let envs = make_envs(&[world], &policy, &episode, 3, 9, 1).unwrap();
+    let cfg = ActorConfig {
+        actor_id: 9,
+        incarnation: 1,
+        chunk_steps: steps,
+        seed: 1,
+        policy: policy.clone(),
+        weight_seed: 5,
+        obs: ObsSpec::default(),
+    };
+    let mut actor = Actor::new(cfg, envs).unwrap();
+    for round in 0..5u64 {
+        let chunks = actor.collect().unwrap();
+        assert_eq!(chunks.len(), 3);
+        // A resent chunk (e.g. after a reconnect) is dropped, not applied twice.
+        let mut wire: Vec<Chunk> = chunks.iter().map(|c| Chunk::decode(&c.encode().unwrap()).unwrap()).collect();
+        wire.push(wire[0].clone());
+        let out = learner.apply(wire).unwrap();
+        assert_eq!((out.accepted, out.duplicates, out.refused.len()), (3, 1, 0), "round {round}");
+        assert_eq!(out.updates.len(), 1);
+        assert!(out.updates[0].loss.total.is_finite() && out.updates[0].grad_norm.is_finite());
+        assert!(out.broadcast_due);
+        assert!(actor.poll_weights(&mut OneShot::of(learner.weights().unwrap())));
+        assert_eq!(actor.weight_version(), round + 1);
+    }
+    let c = learner.counters();
+    let stats = actor.stats();
+    assert_eq!((c.updates, c.frames, c.episodes, c.duplicates), (5, stats.steps, stats.episodes, 5));
+    assert!(stats.episodes > 0, "12-step episodes end inside 40-step runs");
+    // An older broadcast is ignored.
+    let older = Learner::new(LearnerConfig { policy, seed: 5, ..LearnerConfig::default() }).unwrap();
+    assert!(!actor.poll_weights(&mut OneShot::of(older.weights().unwrap())));
+    assert_eq!(actor.weight_version(), learner.version());
+}
 
 /// `Split::Train` house 2: one 6 x 6 m room with three targets (bed, wardrobe, potted plant), small
 /// enough for a test-sized run to learn in (`cogmap train` needs millions of frames in 8 houses).
@@ -74,9 +140,7 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
         let out = learner.apply(chunks).unwrap();
         assert_eq!((out.accepted, out.refused.len()), (ENVS, 0));
         // Weights reach the actor as a broadcast would bring them.
-        let w = learner.weights().unwrap();
-        let mut source = OneShot(Some(cogmap_link::Weights { version: w.version, data: w.bytes.into() }));
-        assert!(actor.poll_weights(&mut source));
+        assert!(actor.poll_weights(&mut OneShot::of(learner.weights().unwrap())));
     }
     assert_eq!(actor.weight_version(), ROUNDS as u64);
     let (after, _) = evaluate(&EvalPolicy::Sampled(learner.model()), &policy, &worlds, &eval).unwrap();
@@ -90,15 +154,4 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
     assert!(after.success_rate >= random.success_rate + 0.2, "trained {after:?} vs random {random:?}");
     assert!(after.success_rate >= before.success_rate + 0.2, "trained {after:?} vs untrained {before:?}");
     assert!(after.spl >= random.spl + 0.1, "trained {after:?} vs random {random:?}");
-}
-
-struct OneShot(Option<cogmap_link::Weights>);
-
-impl cogmap_link::WeightSource for OneShot {
-    fn latest(&mut self) -> Result<Option<cogmap_link::Weights>, cogmap_link::LinkError> {
-        Ok(self.0.take())
-    }
-    fn version(&self) -> u64 {
-        0
-    }
 }

@@ -29,7 +29,7 @@ use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::{
-    Bytes, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES, LinkError, Reconnect,
+    Bytes, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES, Reconnect, TransportError,
     WeightPublisher, WeightSource, Weights,
 };
 
@@ -79,9 +79,9 @@ impl GrpcWeightPublisher {
     }
 
     /// Publishes weights already held as `Bytes` (no copy).
-    pub fn publish_bytes(&mut self, version: u64, data: Bytes) -> Result<(), LinkError> {
+    pub fn publish_bytes(&mut self, version: u64, data: Bytes) -> Result<(), TransportError> {
         if version <= self.version {
-            return Err(LinkError::StaleVersion { version, current: self.version });
+            return Err(TransportError::StaleVersion { version, current: self.version });
         }
         self.tx.send_replace(Some(Weights { version, data }));
         self.version = version;
@@ -90,7 +90,7 @@ impl GrpcWeightPublisher {
 }
 
 impl WeightPublisher for GrpcWeightPublisher {
-    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), LinkError> {
+    fn publish(&mut self, version: u64, data: &[u8]) -> Result<(), TransportError> {
         self.publish_bytes(version, Bytes::copy_from_slice(data))
     }
 
@@ -284,7 +284,7 @@ pub async fn serve_grpc(
     weights: WeightFeed,
     config: GrpcServerConfig,
     shutdown: impl Future<Output = ()> + Send,
-) -> Result<(), LinkError> {
+) -> Result<(), TransportError> {
     let (stop_tx, stop_rx) = watch::channel(false);
     let service = LearnerGrpc { queue, weights: weights.0, config: config.clone(), shutdown: stop_rx };
     let service = LearnerServiceServer::new(service)
@@ -305,7 +305,7 @@ pub async fn serve_grpc(
         .add_service(service)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
-        .map_err(|e| LinkError::Grpc(format!("server: {e}")))
+        .map_err(|e| TransportError::Grpc(format!("server: {e}")))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -342,19 +342,19 @@ impl Default for GrpcSinkConfig {
     }
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime, LinkError> {
+fn runtime() -> Result<tokio::runtime::Runtime, TransportError> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
-        .thread_name("link-grpc")
+        .thread_name("transport-grpc")
         .enable_all()
         .build()
-        .map_err(|e| LinkError::Grpc(format!("start the runtime: {e}")))
+        .map_err(|e| TransportError::Grpc(format!("start the runtime: {e}")))
 }
 
-async fn channel(addr: &str, connect_timeout: Duration) -> Result<Channel, LinkError> {
+async fn channel(addr: &str, connect_timeout: Duration) -> Result<Channel, TransportError> {
     let uri = if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
     Endpoint::from_shared(uri)
-        .map_err(|e| LinkError::Grpc(format!("invalid address {addr:?}: {e}")))?
+        .map_err(|e| TransportError::Grpc(format!("invalid address {addr:?}: {e}")))?
         .connect_timeout(connect_timeout)
         .tcp_nodelay(true)
         .initial_stream_window_size(Some(32 << 20))
@@ -362,7 +362,7 @@ async fn channel(addr: &str, connect_timeout: Duration) -> Result<Channel, LinkE
         .max_frame_size(Some(1 << 20))
         .connect()
         .await
-        .map_err(|e| LinkError::NoPeer(format!("{addr}: {e}")))
+        .map_err(|e| TransportError::NoPeer(format!("{addr}: {e}")))
 }
 
 #[derive(Default)]
@@ -413,12 +413,12 @@ impl std::fmt::Debug for GrpcChunkSink {
 impl GrpcChunkSink {
     /// A sink for the learner at `addr` (`host:port` or `http://host:port`); connects on the
     /// first `send`.
-    pub fn new(addr: &str, config: GrpcSinkConfig) -> Result<GrpcChunkSink, LinkError> {
+    pub fn new(addr: &str, config: GrpcSinkConfig) -> Result<GrpcChunkSink, TransportError> {
         Ok(GrpcChunkSink { addr: addr.to_string(), config, conn: None, next_seq: 0, latencies: None, rt: runtime()? })
     }
 
     /// A sink connected now; `NoPeer` when nothing answers at `addr`.
-    pub fn connect(addr: &str, config: GrpcSinkConfig) -> Result<GrpcChunkSink, LinkError> {
+    pub fn connect(addr: &str, config: GrpcSinkConfig) -> Result<GrpcChunkSink, TransportError> {
         let mut sink = GrpcChunkSink::new(addr, config)?;
         sink.conn = Some(sink.open()?);
         Ok(sink)
@@ -444,7 +444,7 @@ impl GrpcChunkSink {
         self.latencies.as_mut().map(std::mem::take).unwrap_or_default()
     }
 
-    fn open(&self) -> Result<GrpcConn, LinkError> {
+    fn open(&self) -> Result<GrpcConn, TransportError> {
         let addr = self.addr.clone();
         let config = self.config.clone();
         self.rt.block_on(async move {
@@ -453,8 +453,8 @@ impl GrpcChunkSink {
                 .max_encoding_message_size(config.max_chunk_bytes.saturating_add(MESSAGE_OVERHEAD))
                 .max_decoding_message_size(1 << 20);
             let info = client.info(pb::LearnerInfoRequest {}).await.map_err(|s| match s.code() {
-                Code::Unavailable => LinkError::NoPeer(format!("{addr}: {}", s.message())),
-                _ => LinkError::Grpc(format!("Info: {s}")),
+                Code::Unavailable => TransportError::NoPeer(format!("{addr}: {}", s.message())),
+                _ => TransportError::Grpc(format!("Info: {s}")),
             })?;
             let info = info.into_inner();
             let window = config.window.clamp(1, (info.window as usize).max(1));
@@ -462,8 +462,8 @@ impl GrpcChunkSink {
                 config.max_chunk_bytes.min(usize::try_from(info.max_chunk_bytes).unwrap_or(usize::MAX));
             let (tx, rx) = mpsc::channel(window);
             let response = client.push_chunks(ReceiverStream::new(rx)).await.map_err(|s| match s.code() {
-                Code::Unavailable => LinkError::NoPeer(format!("{addr}: {}", s.message())),
-                _ => LinkError::Grpc(format!("PushChunks: {s}")),
+                Code::Unavailable => TransportError::NoPeer(format!("{addr}: {}", s.message())),
+                _ => TransportError::Grpc(format!("PushChunks: {s}")),
             })?;
             let mut acks_in = response.into_inner();
             let acks = Arc::new(Acks::default());
@@ -490,27 +490,28 @@ impl GrpcChunkSink {
         })
     }
 
-    fn ensure_connected(&mut self) -> Result<(), LinkError> {
+    fn ensure_connected(&mut self) -> Result<(), TransportError> {
         if self.conn.is_none() {
-            let conn = self.config.reconnect.retry_blocking(|| self.open(), |e| matches!(e, LinkError::NoPeer(_)))?;
+            let conn =
+                self.config.reconnect.retry_blocking(|| self.open(), |e| matches!(e, TransportError::NoPeer(_)))?;
             tracing::info!(addr = self.addr, "connected to the learner");
             self.conn = Some(conn);
         }
         Ok(())
     }
 
-    fn disconnect(&mut self, extra_lost: usize) -> LinkError {
+    fn disconnect(&mut self, extra_lost: usize) -> TransportError {
         let lost = self.conn.take().map_or(0, |c| c.pending.len()) + extra_lost;
         tracing::warn!(addr = self.addr, lost, "the learner went away");
-        LinkError::Disconnected { addr: self.addr.clone(), lost }
+        TransportError::Disconnected { addr: self.addr.clone(), lost }
     }
 
     /// Takes the acknowledgements that arrived and waits while more than `max_pending` chunks are
     /// unacknowledged.
-    fn reap(&mut self, max_pending: usize) -> Result<(), LinkError> {
+    fn reap(&mut self, max_pending: usize) -> Result<(), TransportError> {
         let Some(conn) = self.conn.as_mut() else { return Ok(()) };
         let acks = conn.acks.clone();
-        let mut state = acks.state.lock().map_err(|_| LinkError::Grpc("ack state poisoned".into()))?;
+        let mut state = acks.state.lock().map_err(|_| TransportError::Grpc("ack state poisoned".into()))?;
         loop {
             while let Some(seq) = state.acked.pop_front() {
                 if let Some(pos) = conn.pending.iter().position(|(s, _)| *s == seq) {
@@ -529,7 +530,7 @@ impl GrpcChunkSink {
                     {
                         let seq = refused.unwrap_or(0);
                         self.conn = None;
-                        LinkError::Refused { seq, reason: format!("{:?}: {}", s.code(), s.message()) }
+                        TransportError::Refused { seq, reason: format!("{:?}: {}", s.code(), s.message()) }
                     }
                     _ => self.disconnect(0),
                 });
@@ -540,19 +541,19 @@ impl GrpcChunkSink {
             state = acks
                 .cv
                 .wait_timeout(state, Duration::from_millis(100))
-                .map_err(|_| LinkError::Grpc("ack state poisoned".into()))?
+                .map_err(|_| TransportError::Grpc("ack state poisoned".into()))?
                 .0;
         }
     }
 
-    fn send_message(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, LinkError> {
+    fn send_message(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, TransportError> {
         if payload.len() > self.config.max_chunk_bytes {
-            return Err(LinkError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
+            return Err(TransportError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
         }
         self.ensure_connected()?;
         let (window, max) = self.conn.as_ref().map_or((1, 0), |c| (c.window, c.max_chunk_bytes));
         if payload.len() > max {
-            return Err(LinkError::TooLarge { len: payload.len(), max });
+            return Err(TransportError::TooLarge { len: payload.len(), max });
         }
         self.reap(window - 1)?;
         let seq = self.next_seq;
@@ -575,18 +576,18 @@ impl GrpcChunkSink {
 }
 
 impl ChunkSink for GrpcChunkSink {
-    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, LinkError> {
+    fn send(&mut self, weight_version: u64, payload: &[u8]) -> Result<u64, TransportError> {
         if payload.len() > self.config.max_chunk_bytes {
-            return Err(LinkError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
+            return Err(TransportError::TooLarge { len: payload.len(), max: self.config.max_chunk_bytes });
         }
         self.send_message(weight_version, Bytes::copy_from_slice(payload))
     }
 
-    fn send_bytes(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, LinkError> {
+    fn send_bytes(&mut self, weight_version: u64, payload: Bytes) -> Result<u64, TransportError> {
         self.send_message(weight_version, payload)
     }
 
-    fn flush(&mut self) -> Result<(), LinkError> {
+    fn flush(&mut self) -> Result<(), TransportError> {
         self.reap(0)
     }
 
@@ -620,7 +621,7 @@ impl GrpcWeightSource {
         version: u64,
         reconnect: Reconnect,
         max_weight_bytes: usize,
-    ) -> Result<GrpcWeightSource, LinkError> {
+    ) -> Result<GrpcWeightSource, TransportError> {
         let rt = runtime()?;
         let newest = Arc::new(Mutex::new(None::<Weights>));
         let connected = Arc::new(AtomicBool::new(false));
@@ -670,14 +671,14 @@ async fn subscribe(
     actor_id: u64,
     have_version: u64,
     max_weight_bytes: usize,
-) -> Result<Streaming<pb::WeightsMessage>, LinkError> {
+) -> Result<Streaming<pb::WeightsMessage>, TransportError> {
     let channel = channel(addr, Duration::from_secs(5)).await?;
     let mut client =
         LearnerServiceClient::new(channel).max_decoding_message_size(max_weight_bytes.saturating_add(MESSAGE_OVERHEAD));
     let response = client
         .subscribe_weights(pb::SubscribeWeightsRequest { have_version, actor_id })
         .await
-        .map_err(|s| LinkError::Grpc(format!("SubscribeWeights: {s}")))?;
+        .map_err(|s| TransportError::Grpc(format!("SubscribeWeights: {s}")))?;
     Ok(response.into_inner())
 }
 
@@ -688,8 +689,8 @@ impl Drop for GrpcWeightSource {
 }
 
 impl WeightSource for GrpcWeightSource {
-    fn latest(&mut self) -> Result<Option<Weights>, LinkError> {
-        let mut slot = self.newest.lock().map_err(|_| LinkError::Grpc("weights slot poisoned".into()))?;
+    fn latest(&mut self) -> Result<Option<Weights>, TransportError> {
+        let mut slot = self.newest.lock().map_err(|_| TransportError::Grpc("weights slot poisoned".into()))?;
         match slot.take() {
             Some(w) if w.version > self.version => {
                 self.version = w.version;

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::{Chunk, ChunkSource, LinkError};
+use crate::{Chunk, ChunkSource, TransportError};
 
 /// Why a chunk was handed back by a push.
 #[derive(Debug)]
@@ -144,7 +144,7 @@ impl ChunkQueue {
 }
 
 impl ChunkSource for ChunkQueue {
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, LinkError> {
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError> {
         let deadline = Instant::now() + timeout;
         let mut s = self.lock();
         loop {
@@ -154,7 +154,7 @@ impl ChunkSource for ChunkQueue {
                 return Ok(Some(chunk));
             }
             if s.closed {
-                return Err(LinkError::Closed);
+                return Err(TransportError::Closed);
             }
             let now = Instant::now();
             if now >= deadline {
@@ -186,7 +186,7 @@ impl ChunkSource for ChunkQueue {
 }
 
 impl<T: ChunkSource + ?Sized> ChunkSource for Arc<T> {
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, LinkError> {
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError> {
         (**self).recv_timeout(timeout)
     }
 
@@ -242,7 +242,7 @@ mod tests {
         q.close();
         assert!(matches!(q.try_push(chunk(1)), Err(PushError::Closed(_))));
         assert_eq!(q.try_recv().unwrap().header.seq, 0);
-        assert!(matches!(q.recv_timeout(Duration::from_secs(5)), Err(LinkError::Closed)));
+        assert!(matches!(q.recv_timeout(Duration::from_secs(5)), Err(TransportError::Closed)));
     }
 
     #[test]

@@ -30,7 +30,7 @@ use candle_core::{Device, Tensor};
 use cogmap_models::loss::Rollout;
 use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant};
 
-use crate::hash::xxh64;
+use xxhash_rust::xxh64::xxh64;
 
 /// The four bytes every encoded chunk starts with.
 pub const MAGIC: [u8; 4] = *b"CGCK";
@@ -782,17 +782,12 @@ impl ChunkBatch {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
-    use cogmap_models::nets::PolicyVariant;
-    use proptest::prelude::*;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    /// A valid chunk of `steps` steps for `cfg` with random contents drawn from `seed`.
-    pub(crate) fn synthetic(cfg: &PolicyConfig, steps: usize, seed: u64) -> Chunk {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+impl Chunk {
+    /// A valid chunk of `steps` steps for `cfg` with random contents drawn from `seed` (for tests
+    /// and benchmarks of whatever consumes chunks).
+    pub fn synthetic(cfg: &PolicyConfig, steps: usize, seed: u64) -> Chunk {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let planes = cfg
             .inputs()
             .into_iter()
@@ -815,7 +810,7 @@ pub(crate) mod tests {
             })
             .collect();
         let n = cfg.num_actions as f32;
-        Chunk {
+        Self {
             header: ChunkHeader {
                 actor_id: rng.random_range(0..8),
                 incarnation: rng.random(),
@@ -832,6 +827,13 @@ pub(crate) mod tests {
             episodes,
         }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cogmap_models::nets::PolicyVariant;
+    use proptest::prelude::*;
 
     fn cfg() -> PolicyConfig {
         PolicyConfig::tiny(PolicyVariant::Ours)
@@ -840,7 +842,7 @@ pub(crate) mod tests {
     #[test]
     fn encode_decode_round_trips_and_has_the_documented_length() {
         for (steps, seed) in [(1, 0), (5, 1), (20, 2)] {
-            let c = synthetic(&cfg(), steps, seed);
+            let c = Chunk::synthetic(&cfg(), steps, seed);
             c.validate(&cfg(), 64).unwrap();
             let bytes = c.encode().unwrap();
             assert_eq!(bytes.len(), c.encoded_len());
@@ -853,7 +855,7 @@ pub(crate) mod tests {
 
     #[test]
     fn decode_names_what_is_wrong() {
-        let bytes = synthetic(&cfg(), 4, 3).encode().unwrap();
+        let bytes = Chunk::synthetic(&cfg(), 4, 3).encode().unwrap();
         let mut bad = bytes.clone();
         bad[0] = b'X';
         assert!(matches!(Chunk::decode(&bad), Err(ChunkError::BadMagic { .. })));
@@ -869,7 +871,7 @@ pub(crate) mod tests {
         long.push(0);
         assert_eq!(Chunk::decode(&long), Err(ChunkError::TrailingBytes { extra: 1 }));
         // A dones byte of 2 with a recomputed checksum: structurally refused.
-        let c = synthetic(&cfg(), 4, 3);
+        let c = Chunk::synthetic(&cfg(), 4, 3);
         let plane_bytes: usize = c.planes.iter().map(|p| 4 * p.data.len()).sum();
         let desc: usize = c.planes.iter().map(|p| 9 + p.name.len()).sum();
         let at = PREFIX + desc + plane_bytes + 4;
@@ -883,7 +885,7 @@ pub(crate) mod tests {
     #[test]
     fn validate_refuses_each_kind_of_defect() {
         let cfg = cfg();
-        let good = synthetic(&cfg, 6, 4);
+        let good = Chunk::synthetic(&cfg, 6, 4);
         good.validate(&cfg, 6).unwrap();
         let check = |f: &dyn Fn(&mut Chunk), want: &dyn Fn(&ChunkError) -> bool| {
             let mut c = good.clone();
@@ -932,7 +934,7 @@ pub(crate) mod tests {
             &|c| c.episodes.push(EpisodeSummary { episode_return: 0.0, length: 1, success: false, min_steps: 1 }),
             &|e| matches!(e, ChunkError::EpisodeCount { .. }),
         );
-        let mut long = synthetic(&cfg, 7, 4);
+        let mut long = Chunk::synthetic(&cfg, 7, 4);
         long.header = good.header;
         assert_eq!(long.validate(&cfg, 6), Err(ChunkError::Steps { steps: 7, max: 6 }));
         let aop = PolicyConfig::tiny(PolicyVariant::Aop);
@@ -942,8 +944,8 @@ pub(crate) mod tests {
     #[test]
     fn stacking_is_time_major_with_bootstrap_rows_last() {
         let cfg = cfg();
-        let a = synthetic(&cfg, 3, 10);
-        let b = synthetic(&cfg, 3, 11);
+        let a = Chunk::synthetic(&cfg, 3, 10);
+        let b = Chunk::synthetic(&cfg, 3, 11);
         let batch = ChunkBatch::stack(&[&a, &b]).unwrap();
         assert_eq!((batch.steps, batch.envs), (3, 2));
         assert_eq!(batch.actions[2 * 2 + 1], u32::from(b.actions[2]));
@@ -957,7 +959,7 @@ pub(crate) mod tests {
         let PolicyInput::Ours { map, mask } = input else { panic!("variant") };
         assert_eq!(map.dims(), [8, 1, 8, 8]);
         assert_eq!(mask.dims(), [8, 1, 16, 16]);
-        let c = synthetic(&cfg, 4, 12);
+        let c = Chunk::synthetic(&cfg, 4, 12);
         assert!(matches!(ChunkBatch::stack(&[&a, &c]), Err(ChunkError::Mismatch(_))));
         let mut short = b.clone();
         short.planes[0].data.truncate(10);
@@ -971,7 +973,7 @@ pub(crate) mod tests {
     #[test]
     fn the_builder_assembles_valid_chunks_of_one_environment() {
         let cfg = cfg();
-        let src = synthetic(&cfg, 5, 20);
+        let src = Chunk::synthetic(&cfg, 5, 20);
         let obs = |t: usize| -> Vec<Vec<f32>> {
             src.planes.iter().map(|p| p.data[t * p.obs_len()..(t + 1) * p.obs_len()].to_vec()).collect()
         };
@@ -1008,7 +1010,7 @@ pub(crate) mod tests {
         fn random_bytes_after_a_valid_prefix_are_refused(
             cut in 0usize..200, tail in proptest::collection::vec(any::<u8>(), 0..4096), seed in 0u64..1000
         ) {
-            let bytes = synthetic(&cfg(), 2, seed).encode().unwrap();
+            let bytes = Chunk::synthetic(&cfg(), 2, seed).encode().unwrap();
             let mut mixed = bytes[..cut.min(bytes.len())].to_vec();
             mixed.extend_from_slice(&tail);
             prop_assume!(mixed != bytes);
@@ -1017,7 +1019,7 @@ pub(crate) mod tests {
 
         #[test]
         fn truncations_and_bit_flips_are_refused(seed in 0u64..1000, steps in 1usize..8, at in any::<prop::sample::Index>(), bit in 0u8..8) {
-            let bytes = synthetic(&cfg(), steps, seed).encode().unwrap();
+            let bytes = Chunk::synthetic(&cfg(), steps, seed).encode().unwrap();
             let cut = at.index(bytes.len());
             prop_assert!(Chunk::decode(&bytes[..cut]).is_err());
             let mut flipped = bytes.clone();
@@ -1031,7 +1033,7 @@ pub(crate) mod tests {
             header in any::<(u64, u64, u64, u64, u64)>(),
             reward in proptest::num::f32::ANY,
         ) {
-            let mut c = synthetic(&cfg(), steps, seed);
+            let mut c = Chunk::synthetic(&cfg(), steps, seed);
             c.header = ChunkHeader { actor_id: header.0, incarnation: header.1, sequence: header.2, env_id: header.3, weight_version: header.4 };
             c.rewards[0] = reward;
             let bytes = c.encode().unwrap();

@@ -1,5 +1,5 @@
 //! Actors and learners in separate processes, killed with SIGKILL mid-stream. The child processes
-//! are this test binary run again with `COGMAP_LINK_CHILD` set (see `child_entry`).
+//! are this test binary run again with `COGMAP_TRANSPORT_CHILD` set (see `child_entry`).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::io::{BufRead, BufReader};
@@ -7,16 +7,16 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use cogmap_link::bench::payload;
-use cogmap_link::ipc::{IpcChunkServer, IpcChunkSink, IpcServerConfig, IpcSinkConfig};
-use cogmap_link::{ChunkQueue, ChunkSink, ChunkSource, LinkError, Reconnect};
+use cogmap_transport::bench::payload;
+use cogmap_transport::ipc::{IpcChunkServer, IpcChunkSink, IpcServerConfig, IpcSinkConfig};
+use cogmap_transport::{ChunkQueue, ChunkSink, ChunkSource, Reconnect, TransportError};
 
 const DEADLINE: Duration = Duration::from_secs(30);
-const CHILD_VAR: &str = "COGMAP_LINK_CHILD";
+const CHILD_VAR: &str = "COGMAP_TRANSPORT_CHILD";
 
 fn unique(name: &str) -> String {
     static N: AtomicU64 = AtomicU64::new(0);
-    format!("cogmap-link-ptest-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+    format!("cogmap-transport-ptest-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
 }
 
 fn chunk_payload(actor: u64, seq: u64) -> Vec<u8> {
@@ -187,7 +187,7 @@ fn an_actor_reconnects_by_itself_after_its_learner_was_killed_and_restarted() {
     // the actor notices (dead-node cleanup) and reports what may be lost, never blocks forever
     match sink.send(0, &chunk_payload(4, 5)).and_then(|_| sink.flush()) {
         Ok(()) => panic!("chunk 5 acknowledged by a killed learner"),
-        Err(LinkError::Disconnected { lost, .. }) => assert!(lost >= 1),
+        Err(TransportError::Disconnected { lost, .. }) => assert!(lost >= 1),
         Err(e) => panic!("expected a disconnect, got {e}"),
     }
     // a new learner process: the next send reconnects by itself and is delivered

@@ -15,11 +15,11 @@
 //! pixels square.
 
 use candle_core::{Device, Tensor};
+use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::Env;
 use cogmap_sim::render::{Frame, Pose};
 use cogmap_sim::topdown::{MapSpec, free_space_map};
-use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant};
 use serde::{Deserialize, Serialize};
 
 /// How ground-truth planes are made.

@@ -20,7 +20,7 @@ use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient, ObservationView};
 use cogmap_env_server::pool::{self, HouseSource, Observation};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_rollout::EpisodeSummary;
-use cogmap_rollout::obs::{ObsError, ObsSpec, ground_truth};
+use cogmap_rollout::obs::{ObsError, PlaneSpec, ground_truth};
 use cogmap_rollout::predicted::{Predictor, PredictorPaths, ViewsRef};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::{Env, EpisodeConfig};
@@ -90,7 +90,7 @@ pub fn episode_seed(seed: u64, actor_id: u64) -> u64 {
 pub struct LocalEnvs {
     envs: Vec<Env>,
     policy: PolicyConfig,
-    obs: ObsSpec,
+    obs: PlaneSpec,
     predictor: Option<Arc<Predictor>>,
 }
 
@@ -105,13 +105,13 @@ impl fmt::Debug for LocalEnvs {
 
 impl LocalEnvs {
     /// A batch over `envs`, observed for `policy` as `obs` says (ground truth).
-    pub fn new(envs: Vec<Env>, policy: PolicyConfig, obs: ObsSpec) -> Self {
+    pub fn new(envs: Vec<Env>, policy: PolicyConfig, obs: PlaneSpec) -> Self {
         Self { envs, policy, obs, predictor: None }
     }
 
     /// A batch over `envs` whose planes `predictor` makes from the rendered cross-views (it must
     /// have been loaded for `policy`).
-    pub fn predicted(envs: Vec<Env>, policy: PolicyConfig, obs: ObsSpec, predictor: Arc<Predictor>) -> Self {
+    pub fn predicted(envs: Vec<Env>, policy: PolicyConfig, obs: PlaneSpec, predictor: Arc<Predictor>) -> Self {
         Self { envs, policy, obs, predictor: Some(predictor) }
     }
 
@@ -216,7 +216,7 @@ pub struct RemoteConfig {
     /// The policy the planes are made for.
     pub policy: PolicyConfig,
     /// How the planes are made.
-    pub obs: ObsSpec,
+    pub obs: PlaneSpec,
     /// Predict the planes with these frozen networks from the servers' RGB cross-views
     /// (`None`: the servers' ground truth).
     pub predicted: Option<PredictorPaths>,
@@ -474,7 +474,7 @@ impl RemoteEnvs {
 #[derive(Clone, Copy)]
 struct Planer<'a> {
     policy: &'a PolicyConfig,
-    spec: &'a ObsSpec,
+    spec: &'a PlaneSpec,
     predictor: Option<&'a Predictor>,
 }
 
@@ -524,7 +524,7 @@ fn convert(views: &[ObsRef<'_>], tracks: &mut [Track], planer: Planer<'_>) -> Re
 pub fn planes_batch(
     views: &[ObsRef<'_>],
     policy: &PolicyConfig,
-    spec: &ObsSpec,
+    spec: &PlaneSpec,
     predictor: Option<&Predictor>,
 ) -> Result<Vec<Planes>, ActorError> {
     let Some(p) = predictor else {
@@ -610,7 +610,7 @@ impl EnvBatch for RemoteEnvs {
 /// The env-server observation spec that carries what [`ground_truth`] builds for `policy`, or
 /// with `predicted` what a [`Predictor`] needs (the RGB cross-views; the target category comes
 /// with every observation).
-pub fn remote_spec(policy: &PolicyConfig, obs: &ObsSpec, predicted: bool) -> Result<pool::ObsSpec, ObsError> {
+pub fn remote_spec(policy: &PolicyConfig, obs: &PlaneSpec, predicted: bool) -> Result<pool::ObsSpec, ObsError> {
     let side = policy.image_size;
     let base = pool::ObsSpec {
         width: side,
@@ -756,7 +756,7 @@ impl<'a> ObsRef<'a> {
 
 /// The planes [`ground_truth`] would build, from an env-server observation asked for with
 /// [`remote_spec`]; refuses an observation of other sizes.
-pub fn planes_of(o: &ObsRef<'_>, policy: &PolicyConfig, spec: &ObsSpec) -> Result<Planes, ObsError> {
+pub fn planes_of(o: &ObsRef<'_>, policy: &PolicyConfig, spec: &PlaneSpec) -> Result<Planes, ObsError> {
     let side = policy.image_size;
     let n = side * side;
     if o.width as usize != side || o.height as usize != side {

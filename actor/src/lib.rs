@@ -18,7 +18,7 @@ use candle_core::Device;
 use cogmap_env_server::client::ClientError;
 use cogmap_env_server::pool::env_seed;
 use cogmap_models::nets::PolicyConfig;
-use cogmap_rollout::obs::{ObsError, ObsSpec, batch_input};
+use cogmap_rollout::obs::{ObsError, PlaneSpec, batch_input};
 use cogmap_rollout::predicted::PredictError;
 use cogmap_rollout::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyReplica, ReplicaError, WeightsSnapshot};
 use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
@@ -87,7 +87,7 @@ pub struct ActorConfig {
     /// broadcast the actor acts with the learner's version 0.
     pub weight_seed: u64,
     /// How ground-truth planes are made.
-    pub obs: ObsSpec,
+    pub obs: PlaneSpec,
 }
 
 /// SplitMix64 of `x`, to derive independent seeds.

@@ -62,7 +62,7 @@ fn setup(envs: usize, steps: usize) -> (Actor, PolicyConfig) {
         seed: 11,
         policy: policy.clone(),
         weight_seed: 5,
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
     };
     (Actor::new(cfg, envs).unwrap(), policy)
 }

@@ -18,7 +18,7 @@ use cogmap_env_server::ipc::{IpcError, serve_ipc};
 use cogmap_env_server::pool::{EnvPool, PoolConfig};
 use cogmap_models::nets::{Mapper, MapperConfig, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig};
 use cogmap_rollout::eval::load_houses;
-use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::obs::PlaneSpec;
 use cogmap_rollout::predicted::{Predictor, PredictorPaths};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::EpisodeConfig;
@@ -55,7 +55,7 @@ fn remote_cfg(servers: Vec<EnvServerAddr>, policy: &PolicyConfig, envs: usize) -
         episode: episode(),
         seed: episode_seed(SEED, ACTOR),
         policy: policy.clone(),
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
         predicted: None,
         reconnect: reconnect(),
         ipc_timeout: Duration::from_secs(60),
@@ -170,7 +170,7 @@ fn compare(policy: &PolicyConfig, remote: &mut dyn EnvBatch, envs: usize, steps:
     let mut local = LocalEnvs::new(
         make_envs(&worlds, policy, &episode(), envs, ACTOR, SEED).unwrap(),
         policy.clone(),
-        ObsSpec::default(),
+        PlaneSpec::default(),
     );
     compare_batches(&mut local, remote, envs, steps);
 }
@@ -304,7 +304,7 @@ fn actor_cfg(policy: &PolicyConfig, steps: usize) -> ActorConfig {
         seed: SEED,
         policy: policy.clone(),
         weight_seed: 5,
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
     }
 }
 
@@ -410,11 +410,11 @@ fn predicted_policy() -> PolicyConfig {
 
 fn predicted_local(policy: &PolicyConfig, paths: &PredictorPaths, envs: usize) -> LocalEnvs {
     let worlds = load_houses(Split::Train, 0, HOUSES).unwrap();
-    let predictor = Arc::new(Predictor::load(paths, policy, &ObsSpec::default()).unwrap());
+    let predictor = Arc::new(Predictor::load(paths, policy, &PlaneSpec::default()).unwrap());
     LocalEnvs::predicted(
         make_envs(&worlds, policy, &episode(), envs, ACTOR, SEED).unwrap(),
         policy.clone(),
-        ObsSpec::default(),
+        PlaneSpec::default(),
         predictor,
     )
 }

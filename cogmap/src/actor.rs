@@ -14,7 +14,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, LocalEnvs, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
 use cogmap_rollout::eval::load_houses;
-use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::obs::PlaneSpec;
 use cogmap_rollout::predicted::{Predictor, PredictorPaths};
 use cogmap_sim::procgen::Split;
 use cogmap_transport::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
@@ -98,7 +98,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         seed: args.seed,
         policy: policy.clone(),
         weight_seed: preset.learner.seed,
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
     };
     let predicted = predictor_paths(args.mapper.clone(), args.segmenter.clone());
     let predictor = match &predicted {

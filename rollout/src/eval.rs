@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::obs::{ObsError, ObsSpec, batch_input, ground_truth};
+use crate::obs::{ObsError, PlaneSpec, batch_input, ground_truth};
 use crate::predicted::{PredictError, Predictor, PredictorPaths};
 
 /// The multiples of the minimal steps the success rates are reported for.
@@ -39,7 +39,7 @@ pub struct EvalConfig {
     /// Seed of the episodes (starts, targets) and of the random policy.
     pub seed: u64,
     /// How the ground-truth planes are made.
-    pub obs: ObsSpec,
+    pub obs: PlaneSpec,
     /// The goal rule.
     pub goal: GoalKind,
     /// The greedy policy sees the predicted representations of these frozen networks instead of
@@ -62,7 +62,7 @@ impl Default for EvalConfig {
             max_steps: 1000,
             min_distance: 5,
             seed: 0,
-            obs: ObsSpec::default(),
+            obs: PlaneSpec::default(),
             goal: GoalKind::BestViews,
             predicted: None,
             targets: TargetSet::Any,

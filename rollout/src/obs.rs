@@ -5,11 +5,11 @@
 //!
 //! Ground truth per variant (planes in [`PolicyConfig::inputs`] order, each C x S x S f32):
 //! - `Ours`: `map` = the egocentric free-space map ([`free_space_map`], `map_size` cells over
-//!   [`ObsSpec::map_extent`] metres) in the policy's convention 1 = free, 0 = occupied; `mask` =
+//!   [`PlaneSpec::map_extent`] metres) in the policy's convention 1 = free, 0 = occupied; `mask` =
 //!   the target attention mask of the front view (1 where the semantic render shows the target).
 //! - `Aop`: `rgb` = the front view's RGB in [0, 1] (channel-major), and `mask`.
 //! - `Gaple`: `seg` = the front view's semantic classes one-hot, and `depth` = metres divided by
-//!   [`ObsSpec::depth_max`], clamped to [0, 1].
+//!   [`PlaneSpec::depth_max`], clamped to [0, 1].
 //!
 //! Image planes are rendered with the environment's own camera, which must be `image_size`
 //! pixels square.
@@ -22,17 +22,18 @@ use cogmap_sim::render::{Frame, Pose};
 use cogmap_sim::topdown::{MapSpec, free_space_map};
 use serde::{Deserialize, Serialize};
 
-/// How ground-truth planes are made.
+/// How the policy's observation planes are made from a state (the env-server's `ObsSpec`, by
+/// contrast, says which images and maps it renders).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ObsSpec {
+pub struct PlaneSpec {
     /// Side of the free-space map in metres (the mapper's 3.2 m by default).
     pub map_extent: f32,
     /// Depth that maps to 1.0 in the depth plane (metres).
     pub depth_max: f32,
 }
 
-impl Default for ObsSpec {
+impl Default for PlaneSpec {
     fn default() -> Self {
         Self { map_extent: 3.2, depth_max: 10.0 }
     }
@@ -58,7 +59,7 @@ pub enum ObsError {
 
 /// The ground-truth planes of `env`'s current state for `cfg`'s policy, one `Vec` of C * S * S
 /// values per input plane, in [`PolicyConfig::inputs`] order.
-pub fn ground_truth(env: &Env, cfg: &PolicyConfig, spec: &ObsSpec) -> Result<Vec<Vec<f32>>, ObsError> {
+pub fn ground_truth(env: &Env, cfg: &PolicyConfig, spec: &PlaneSpec) -> Result<Vec<Vec<f32>>, ObsError> {
     let cam = env.camera();
     let side = cfg.image_size;
     if cam.width != side || cam.height != side {
@@ -182,7 +183,7 @@ mod tests {
         let mut seen_target = false;
         let (mut steps, mut centre_free) = (0, 0);
         for _ in 0..1000 {
-            let planes = ground_truth(&e, &cfg, &ObsSpec::default()).unwrap();
+            let planes = ground_truth(&e, &cfg, &PlaneSpec::default()).unwrap();
             assert_eq!((planes.len(), planes[0].len(), planes[1].len()), (2, 32 * 32, 32 * 32));
             // The policy's convention is the complement of the simulator's (1 = occupied).
             let mut occupied = vec![0u8; 32 * 32];
@@ -209,10 +210,10 @@ mod tests {
         assert!(centre_free * 10 >= steps * 8, "centre free in {centre_free} of {steps} steps");
         assert!(seen_target, "following the oracle, the target comes into view");
         assert_eq!(
-            ground_truth(&e, &cfg, &ObsSpec::default()).unwrap()[1].iter().sum::<f32>() as u32,
+            ground_truth(&e, &cfg, &PlaneSpec::default()).unwrap()[1].iter().sum::<f32>() as u32,
             e.target_pixels()
         );
-        let input = batch_input(&cfg, &[ground_truth(&e, &cfg, &ObsSpec::default()).unwrap()], &Device::Cpu).unwrap();
+        let input = batch_input(&cfg, &[ground_truth(&e, &cfg, &PlaneSpec::default()).unwrap()], &Device::Cpu).unwrap();
         let PolicyInput::Ours { map, mask } = input else { panic!("variant") };
         assert_eq!((map.dims(), mask.dims()), ([1, 1, 32, 32].as_slice(), [1, 1, 32, 32].as_slice()));
     }
@@ -221,11 +222,11 @@ mod tests {
     fn other_variants_and_refusals() {
         let e = env(16);
         let aop = PolicyConfig::tiny(PolicyVariant::Aop);
-        let planes = ground_truth(&e, &aop, &ObsSpec::default()).unwrap();
+        let planes = ground_truth(&e, &aop, &PlaneSpec::default()).unwrap();
         assert_eq!(planes[0].len(), 3 * 16 * 16);
         assert!(planes[0].iter().all(|v| (0.0..=1.0).contains(v)) && planes[0].iter().any(|&v| v > 0.0));
         let gaple = PolicyConfig { seg_classes: num_classes(), ..PolicyConfig::tiny(PolicyVariant::Gaple) };
-        let planes = ground_truth(&e, &gaple, &ObsSpec::default()).unwrap();
+        let planes = ground_truth(&e, &gaple, &PlaneSpec::default()).unwrap();
         let n = 16 * 16;
         for p in 0..n {
             let hot: f32 = (0..num_classes()).map(|c| planes[0][c * n + p]).sum();
@@ -233,9 +234,9 @@ mod tests {
         }
         assert!(planes[1].iter().all(|v| (0.0..=1.0).contains(v)));
         let wrong = PolicyConfig::tiny(PolicyVariant::Gaple);
-        assert!(matches!(ground_truth(&e, &wrong, &ObsSpec::default()), Err(ObsError::Config(_))));
+        assert!(matches!(ground_truth(&e, &wrong, &PlaneSpec::default()), Err(ObsError::Config(_))));
         let big = PolicyConfig { image_size: 32, ..PolicyConfig::tiny(PolicyVariant::Ours) };
-        assert!(matches!(ground_truth(&e, &big, &ObsSpec::default()), Err(ObsError::Camera { .. })));
+        assert!(matches!(ground_truth(&e, &big, &PlaneSpec::default()), Err(ObsError::Camera { .. })));
         let ours = PolicyConfig::tiny(PolicyVariant::Ours);
         assert!(batch_input(&ours, &[vec![vec![0.0; 64]]], &Device::Cpu).is_err());
     }

@@ -5,7 +5,7 @@
 //!
 //! For the `Ours` policy: `map` = the mapper's arg-max over (occupied, free) of the 4 cross-views,
 //! 1 = free, resampled (nearest cell centre) from the mapper's map to the policy's `map_size` cells
-//! over [`ObsSpec::map_extent`] metres (the policy's window must lie inside the mapper's); `mask` =
+//! over [`PlaneSpec::map_extent`] metres (the policy's window must lie inside the mapper's); `mask` =
 //! 1 where the segmenter's arg-max class of the front view is the target's class. Inference only
 //! (batch norms use their running statistics), one batched forward pass of each network per call.
 //!
@@ -28,7 +28,7 @@ use cogmap_sim::episode::Env;
 use cogmap_sim::render::Frame;
 use serde::{Deserialize, Serialize};
 
-use crate::obs::ObsSpec;
+use crate::obs::PlaneSpec;
 use xxhash_rust::xxh64::xxh64;
 
 /// Predictions a [`Predictor`] remembers by default: the states of a few houses (setting 2 trains
@@ -242,7 +242,7 @@ impl std::fmt::Debug for Predictor {
 impl Predictor {
     /// Loads both checkpoints (configurations from the files) and checks that they can make
     /// `policy`'s planes as `obs` describes them; every refusal names the file.
-    pub fn load(paths: &PredictorPaths, policy: &PolicyConfig, obs: &ObsSpec) -> Result<Self, PredictError> {
+    pub fn load(paths: &PredictorPaths, policy: &PolicyConfig, obs: &PlaneSpec) -> Result<Self, PredictError> {
         let device = Device::Cpu;
         if policy.variant != PolicyVariant::Ours {
             return Err(PredictError::Variant(policy.variant));
@@ -258,7 +258,7 @@ impl Predictor {
         segmenter: Model<Segmenter>,
         paths: PredictorPaths,
         policy: &PolicyConfig,
-        obs: &ObsSpec,
+        obs: &PlaneSpec,
     ) -> Result<Self, PredictError> {
         if policy.variant != PolicyVariant::Ours {
             return Err(PredictError::Variant(policy.variant));
@@ -520,7 +520,7 @@ mod tests {
             Model::new(&SegmenterConfig::tiny(num_classes()), 2, &Device::Cpu).unwrap(),
             paths,
             &policy,
-            &ObsSpec::default(),
+            &PlaneSpec::default(),
         )
         .unwrap();
         let rgb: Vec<u8> = (0..VIEWS * 3 * 32 * 32).map(|i| (i * 7 % 251) as u8).collect();
@@ -560,7 +560,7 @@ mod tests {
             Model::new(&SegmenterConfig::tiny(num_classes()), 2, &Device::Cpu).unwrap(),
             PredictorPaths { mapper: "m".into(), segmenter: "s".into() },
             &policy,
-            &ObsSpec::default(),
+            &PlaneSpec::default(),
         )
         .unwrap()
         .with_memo(memo)
@@ -612,7 +612,7 @@ mod load_tests {
     fn checkpoints_load_and_predict_in_process_environments() {
         let dir = tempfile::tempdir().unwrap();
         let paths = tiny_checkpoints(dir.path());
-        let p = Predictor::load(&paths, &policy(), &ObsSpec::default()).unwrap();
+        let p = Predictor::load(&paths, &policy(), &PlaneSpec::default()).unwrap();
         let world = Arc::new(World::new(generate_split(Split::Val, 0).unwrap()).unwrap());
         let camera = Camera { width: 32, height: 32, ..Camera::default() };
         let envs: Vec<Env> =
@@ -624,7 +624,7 @@ mod load_tests {
             assert!(e.iter().flatten().all(|&v| v == 0.0 || v == 1.0));
         }
         // The same files give the same planes; one environment alone gives its batch row.
-        let again = Predictor::load(&paths, &policy(), &ObsSpec::default()).unwrap();
+        let again = Predictor::load(&paths, &policy(), &PlaneSpec::default()).unwrap();
         assert_eq!(again.predict_envs(&envs).unwrap(), planes);
         assert_eq!(p.predict_envs(&envs[1..2]).unwrap()[0], planes[1]);
         // A camera of another size is refused.
@@ -637,8 +637,8 @@ mod load_tests {
     fn missing_and_mismatched_checkpoints_are_refused_clearly() {
         let dir = tempfile::tempdir().unwrap();
         let good = tiny_checkpoints(dir.path());
-        let obs = ObsSpec::default();
-        let msg = |paths: &PredictorPaths, policy: &PolicyConfig, obs: &ObsSpec| {
+        let obs = PlaneSpec::default();
+        let msg = |paths: &PredictorPaths, policy: &PolicyConfig, obs: &PlaneSpec| {
             Predictor::load(paths, policy, obs).unwrap_err().to_string()
         };
         let missing = PredictorPaths { mapper: dir.path().join("nope.safetensors"), ..good.clone() };
@@ -656,9 +656,9 @@ mod load_tests {
         let e = msg(&PredictorPaths { mapper: m16.clone(), ..good.clone() }, &policy(), &obs);
         assert!(e.contains("16 x 16 views") && e.contains("32 x 32") && e.contains("m16.safetensors"), "{e}");
         // The policy's map covers more than the mapper's; less is a centred crop.
-        let e = msg(&good, &policy(), &ObsSpec { map_extent: 4.0, ..obs });
+        let e = msg(&good, &policy(), &PlaneSpec { map_extent: 4.0, ..obs });
         assert!(e.contains("covers 4 m") && e.contains("only 3.2 m"), "{e}");
-        assert!(Predictor::load(&good, &policy(), &ObsSpec { map_extent: 1.6, ..obs }).is_ok());
+        assert!(Predictor::load(&good, &policy(), &PlaneSpec { map_extent: 1.6, ..obs }).is_ok());
         // Another map size is resampled.
         let big = PolicyConfig { map_size: 16, ..policy() };
         let p = Predictor::load(&good, &big, &obs).unwrap();

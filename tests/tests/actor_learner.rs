@@ -10,7 +10,7 @@ use cogmap_learner::{Learner, LearnerConfig};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_models::optim::LrSchedule;
 use cogmap_rollout::eval::{EvalConfig, EvalPolicy, evaluate, load_houses};
-use cogmap_rollout::obs::ObsSpec;
+use cogmap_rollout::obs::PlaneSpec;
 use cogmap_rollout::{Chunk, WeightsSnapshot};
 use cogmap_sim::episode::{EpisodeConfig, World};
 use cogmap_sim::procgen::{Split, generate_split};
@@ -50,7 +50,7 @@ fn the_learner_accepts_the_actors_chunks_once_and_the_actor_follows_its_weights(
         seed: 1,
         policy: policy.clone(),
         weight_seed: 5,
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
     };
     let mut actor = Actor::new(cfg, envs).unwrap();
     for round in 0..5u64 {
@@ -123,7 +123,7 @@ fn a_short_fixed_seed_run_beats_random_on_its_training_house() {
         seed: 1,
         policy: policy.clone(),
         weight_seed: 2,
-        obs: ObsSpec::default(),
+        obs: PlaneSpec::default(),
     };
     let mut actor = Actor::new(cfg, envs).unwrap();
     let eval = EvalConfig {

@@ -7,7 +7,6 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
@@ -21,7 +20,9 @@ use cogmap_transport::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkCo
 use cogmap_transport::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
 use cogmap_transport::{ChunkSink, Reconnect, WeightSource};
 
-use crate::train::Preset;
+use cogmap_experiments::signals;
+
+use crate::config::ConfigArgs;
 
 /// Arguments of `cogmap actor`.
 #[derive(Args, Debug)]
@@ -35,9 +36,9 @@ pub struct ActorArgs {
     /// This actor's id.
     #[arg(long)]
     id: u64,
-    /// The preset (must match the learner's).
-    #[arg(long, default_value = "quick")]
-    preset: String,
+    /// The preset or config (must match the learner's), and overrides.
+    #[command(flatten)]
+    config: ConfigArgs,
     /// Environments driven together (default: the preset's).
     #[arg(long)]
     envs: Option<usize>,
@@ -74,15 +75,9 @@ pub struct ActorArgs {
     segmenter: Option<PathBuf>,
 }
 
-/// The frozen networks `--mapper` and `--segmenter` name (clap makes sure both or neither are
-/// given).
-pub fn predictor_paths(mapper: Option<PathBuf>, segmenter: Option<PathBuf>) -> Option<PredictorPaths> {
-    Some(PredictorPaths { mapper: mapper?, segmenter: segmenter? })
-}
-
 /// Runs `cogmap actor`.
 pub fn run_actor(args: ActorArgs) -> Result<()> {
-    let preset = Preset::by_name(&args.preset)?;
+    let preset = args.config.resolve(&[])?;
     preset.check_networks(args.mapper.is_some())?;
     let policy = preset.learner.policy.clone();
     let houses = args.houses.unwrap_or(preset.train_houses);
@@ -100,7 +95,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         weight_seed: preset.learner.seed,
         obs: PlaneSpec::default(),
     };
-    let predicted = predictor_paths(args.mapper.clone(), args.segmenter.clone());
+    let predicted = PredictorPaths::pair(args.mapper.clone(), args.segmenter.clone());
     let predictor = match &predicted {
         Some(paths) => Some(Arc::new(
             Predictor::load(paths, &policy, &cfg.obs).context("loading the predicted representations' networks")?,
@@ -149,12 +144,7 @@ pub fn run_actor(args: ActorArgs) -> Result<()> {
         Actor::with_envs(cfg, Box::new(remote)).context("building the actor")?
     };
 
-    let stop = Arc::new(AtomicBool::new(false));
-    crate::learner::on_shutdown_signal(stop.clone())?;
-    if args.exit_on_stdin_eof {
-        let s = stop.clone();
-        crate::learner::on_stdin_eof(move || s.store(true, Ordering::Release))?;
-    }
+    let stop = signals::stop_flag(args.exit_on_stdin_eof)?;
 
     let reconnect = Reconnect {
         min_delay: Duration::from_millis(20),

@@ -3,13 +3,13 @@
 mod actor;
 mod args;
 mod bench;
+mod config;
 mod dataset;
 mod learner;
 mod pretrain;
 mod render;
 mod report;
 mod serve;
-mod thesis;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -48,6 +48,8 @@ enum Command {
     Actor(actor::ActorArgs),
     /// Start a learner and actors on this host, train, evaluate on new houses, write a summary.
     Train(train::TrainArgs),
+    /// List the training presets, or print one as a run config (TOML).
+    Presets(config::PresetsArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -95,6 +97,7 @@ fn run() -> anyhow::Result<()> {
         Command::Learner(args) => learner::run_learner(args),
         Command::Actor(args) => actor::run_actor(args),
         Command::Train(args) => train::run_train(args),
+        Command::Presets(args) => config::run_presets(args),
     }
 }
 

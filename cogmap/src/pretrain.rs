@@ -9,7 +9,6 @@ use cogmap_dataset::Kind;
 use cogmap_models::nets::planner::FuserKind;
 use cogmap_pretrain::preset::{Overrides, Preset, default_run, plan, run_plan};
 use cogmap_pretrain::{EpisodeOptions, Progress, run};
-use indicatif::{ProgressBar, ProgressStyle};
 
 /// The planner's fuser on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -67,39 +66,6 @@ pub struct PretrainArgs {
     pub temperature: Option<f64>,
 }
 
-/// An indicatif bar per stage.
-struct Bars {
-    bar: Option<ProgressBar>,
-}
-
-impl Progress for Bars {
-    fn begin(&mut self, stage: &str, total: u64, done: u64) {
-        let bar = ProgressBar::new(total);
-        let style = ProgressStyle::with_template("{prefix:>22} [{bar:30}] {pos}/{len} {msg} ({elapsed} < {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> ");
-        bar.set_style(style);
-        bar.set_prefix(stage.to_string());
-        bar.set_position(done);
-        self.bar = Some(bar);
-    }
-
-    fn advance(&mut self, done: u64, message: &str) {
-        if let Some(b) = &self.bar {
-            b.set_position(done);
-            if !message.is_empty() {
-                b.set_message(message.to_string());
-            }
-        }
-    }
-
-    fn end(&mut self) {
-        if let Some(b) = self.bar.take() {
-            b.finish();
-        }
-    }
-}
-
 /// Runs `cogmap pretrain`.
 pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     let kind: Kind = args.net.parse().with_context(|| format!("unknown network {:?}", args.net))?;
@@ -128,7 +94,7 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         temperature: args.temperature,
     };
-    let mut bars = Bars { bar: None };
+    let mut bars = cogmap_experiments::progress::Bars::default();
     let result = match (&args.preset, &args.data) {
         (Some(name), _) => {
             let preset: Preset = name.parse()?;

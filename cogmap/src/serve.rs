@@ -139,7 +139,7 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
 /// tokio's stdin would keep the runtime from shutting down while a read is pending).
 fn watch_stdin_eof() -> anyhow::Result<tokio::sync::oneshot::Receiver<()>> {
     let (tx, rx) = tokio::sync::oneshot::channel();
-    crate::learner::on_stdin_eof(move || {
+    cogmap_experiments::signals::on_stdin_eof(move || {
         let _ = tx.send(());
     })?;
     Ok(rx)

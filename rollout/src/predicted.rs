@@ -108,6 +108,14 @@ pub struct PredictorPaths {
     pub segmenter: PathBuf,
 }
 
+impl PredictorPaths {
+    /// The pair that `mapper` and `segmenter` name, if both are given (command lines take them
+    /// as two options that need each other).
+    pub fn pair(mapper: Option<PathBuf>, segmenter: Option<PathBuf>) -> Option<Self> {
+        Some(Self { mapper: mapper?, segmenter: segmenter? })
+    }
+}
+
 /// Why predicted planes could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum PredictError {

@@ -64,7 +64,8 @@ impl TargetSet {
 }
 
 /// The rules of an episode.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct EpisodeConfig {
     /// Steps after which an episode ends as a failure.
     pub max_steps: u32,
@@ -73,6 +74,7 @@ pub struct EpisodeConfig {
     pub min_distance: u32,
     /// The constant k of eq. 3.5; `None` means 1 / (camera width * height), so that a reward is
     /// the fraction of the view the target covers.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub reward_scale: Option<f32>,
     /// Added to the reward of the step that reaches a goal (0 in the thesis).
     pub success_reward: f32,

@@ -14,12 +14,9 @@
 
 use std::fmt::Write as _;
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use cogmap_dataset::Kind;
 use cogmap_learner::LearnerConfig;
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_models::optim::LrSchedule;
@@ -34,7 +31,11 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::train::{EvalGroup, Preset, Representation, Summary, TrainArgs, train_once};
+use crate::config::{self, Set, Source};
+use crate::error::{Context, Result, bail};
+use crate::preset::{EvalGroup, Preset, Representation};
+use crate::signals;
+use crate::train::{Summary, TrainOptions, train_once};
 
 /// Targets setting 1 trains on (the thesis's 6).
 pub const SETTING1_TARGETS: usize = 6;
@@ -106,8 +107,8 @@ impl ThesisRun {
                 p.train_first = house;
                 p.train_houses = 1;
                 p.episode.targets = TargetSet::Only(trained.clone());
-                let group = |name, targets| EvalGroup {
-                    name,
+                let group = |name: &str, targets| EvalGroup {
+                    name: name.into(),
                     split: Split::Train,
                     first: house,
                     houses: 1,
@@ -126,7 +127,7 @@ impl ThesisRun {
                 let per_house = |n: u64| (episodes as u64).div_ceil(n) as usize;
                 p.evals = vec![
                     EvalGroup {
-                        name: "new_scenes",
+                        name: "new_scenes".into(),
                         split: Split::Test,
                         first: 0,
                         houses: new_houses,
@@ -134,7 +135,7 @@ impl ThesisRun {
                         targets: TargetSet::Any,
                     },
                     EvalGroup {
-                        name: "trained_scenes",
+                        name: "trained_scenes".into(),
                         split: Split::Train,
                         first: 0,
                         houses,
@@ -248,7 +249,7 @@ impl Study {
         }
     }
 
-    fn name(&self) -> &'static str {
+    pub fn name(&self) -> &'static str {
         if self.tiny { "thesis-tiny" } else { "thesis" }
     }
 
@@ -282,49 +283,50 @@ struct StudyRun {
     summary: Summary,
 }
 
-/// Runs the study into `args.out`: the frozen networks (given, or pretrained), then every run
-/// that has no summary yet.
-pub fn run_study(args: &TrainArgs, study: Study) -> Result<()> {
+/// Runs the study into `opts.out`: the frozen networks (given, or pretrained), then every run
+/// that has no summary yet, each with `sets` applied to its preset. Returns the study's summary,
+/// or `None` when a signal stopped it (starting it again resumes it).
+pub fn run_study(opts: &TrainOptions, study: Study, sets: &[Set]) -> Result<Option<serde_json::Value>> {
     let wall = Instant::now();
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let interrupted = Arc::new(AtomicBool::new(false));
-    crate::learner::on_shutdown_signal(interrupted.clone())?;
-    let predicted = match crate::actor::predictor_paths(args.mapper.clone(), args.segmenter.clone()) {
-        Some(p) => p,
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let interrupted = signals::stop_flag(false)?;
+    let predicted = match &opts.predicted {
+        Some(p) => p.clone(),
         None if study.tiny => bail!("{} needs --mapper and --segmenter (it pretrains nothing)", study.name()),
-        None => pretrain_networks(&args.out.join("pretrain"))?,
+        None => pretrain_networks(&out.join("pretrain"))?,
     };
     let mut runs = Vec::new();
     for run in study.runs() {
         let name = run.name();
-        let dir = args.out.join(&name);
+        let dir = out.join(&name);
         if let Some(summary) = finished(&dir) {
             tracing::info!(run = %name, "already finished; keeping its summary");
             runs.push(StudyRun { name, setting: run.setting, representation: run.representation, summary });
             continue;
         }
-        let preset = run.preset().with_context(|| format!("preparing {name}"))?;
+        let preset =
+            config::resolve(&Source::Preset(name.clone()), sets).with_context(|| format!("preparing {name}"))?;
         let paths = (run.representation == Representation::Predicted).then_some(&predicted);
         let resume = dir.join("checkpoints").is_dir();
         tracing::info!(run = %name, resume, "training");
         let Some(summary) =
-            train_once(args, &preset, &dir, paths, resume, &interrupted).with_context(|| format!("running {name}"))?
+            train_once(opts, &preset, &dir, paths, resume, &interrupted).with_context(|| format!("running {name}"))?
         else {
             tracing::info!("interrupted: the study stops; starting it again resumes it");
-            return Ok(());
+            return Ok(None);
         };
         runs.push(StudyRun { name, setting: run.setting, representation: run.representation, summary });
     }
     let tables = tables(&runs);
-    let path = args.out.join("tables.md");
+    let path = out.join("tables.md");
     cogmap_sim::util::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     let summary =
         StudySummary { preset: study.name(), predicted: &predicted, runs, wall_seconds: wall.elapsed().as_secs_f64() };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
-    let path = args.out.join("summary.json");
+    let path = out.join("summary.json");
     cogmap_sim::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
-    println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
-    Ok(())
+    serde_json::to_value(&summary).context("encoding the summary").map(Some)
 }
 
 /// The summary of a run that finished, if `dir` has one that parses.
@@ -342,29 +344,21 @@ fn finished(dir: &Path) -> Option<Summary> {
 /// Trains the mapper and the segmenter with their `full` presets into `dir/{mapper,segmenter}`
 /// (each resumes from its checkpoint; a finished one, with its `result.json`, is kept).
 fn pretrain_networks(dir: &Path) -> Result<PredictorPaths> {
-    let exe = std::env::current_exe().context("locating the cogmap executable")?;
-    let checkpoint = |net: &str| -> Result<std::path::PathBuf> {
-        let out = dir.join(net);
+    let checkpoint = |kind: Kind| -> Result<std::path::PathBuf> {
+        let out = dir.join(kind.to_string());
         let file = out.join("checkpoint.safetensors");
-        if out.join("result.json").is_file() && file.is_file() {
-            tracing::info!(net, "pretrained already");
+        if out.join(cogmap_pretrain::run::RESULT_FILE).is_file() && file.is_file() {
+            tracing::info!(%kind, "pretrained already");
             return Ok(file);
         }
-        tracing::info!(net, out = %out.display(), "pretraining for the predicted representations");
-        let status = Command::new(&exe)
-            .args(["pretrain", net, "--preset", "full", "--out"])
-            .arg(&out)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .status()
-            .with_context(|| format!("starting cogmap pretrain {net}"))?;
-        if !status.success() {
-            bail!("cogmap pretrain {net} --preset full failed ({status}); its output is in {}", out.display());
-        }
+        tracing::info!(%kind, out = %out.display(), "pretraining for the predicted representations");
+        let plan = cogmap_pretrain::preset::plan(kind, cogmap_pretrain::preset::Preset::Full, &out);
+        let mut bars = crate::progress::Bars::default();
+        cogmap_pretrain::preset::run_plan(&plan, &mut bars)
+            .with_context(|| format!("pretraining the {kind} (its output is in {})", out.display()))?;
         Ok(file)
     };
-    Ok(PredictorPaths { mapper: checkpoint("mapper")?, segmenter: checkpoint("segmenter")? })
+    Ok(PredictorPaths { mapper: checkpoint(Kind::Mapper)?, segmenter: checkpoint(Kind::Segmenter)? })
 }
 
 /// The thesis's own rows of one of Tables 3-1 and 3-2.
@@ -508,8 +502,14 @@ mod tests {
         let TargetSet::Only(trained) = &p.episode.targets else { panic!("{:?}", p.episode.targets) };
         assert_eq!(trained.len(), SETTING1_TARGETS);
         assert_eq!(p.evals.len(), 2);
-        assert_eq!((p.evals[0].name, &p.evals[0].targets), ("new_targets", &TargetSet::Except(trained.clone())));
-        assert_eq!((p.evals[1].name, &p.evals[1].targets), ("trained_targets", &TargetSet::Only(trained.clone())));
+        assert_eq!(
+            (p.evals[0].name.as_str(), &p.evals[0].targets),
+            ("new_targets", &TargetSet::Except(trained.clone()))
+        );
+        assert_eq!(
+            (p.evals[1].name.as_str(), &p.evals[1].targets),
+            ("trained_targets", &TargetSet::Only(trained.clone()))
+        );
         assert!(p.evals.iter().all(|g| g.split == Split::Train && g.first == p.train_first && g.houses == 1));
         // the same house and targets every time (the learner and the actors build it apart)
         let again = Preset::by_name(&run.name()).unwrap();
@@ -527,7 +527,7 @@ mod tests {
         let p = ThesisRun { tiny: false, setting: 2, representation: Representation::Predicted }.preset().unwrap();
         assert_eq!((p.train_first, p.train_houses, p.representation), (0, SETTING2_HOUSES, Representation::Predicted));
         assert_eq!(p.episode.targets, TargetSet::Any);
-        let names: Vec<_> = p.evals.iter().map(|g| (g.name, g.split, g.houses)).collect();
+        let names: Vec<_> = p.evals.iter().map(|g| (g.name.as_str(), g.split, g.houses)).collect();
         assert_eq!(names, vec![("new_scenes", Split::Test, 10), ("trained_scenes", Split::Train, SETTING2_HOUSES)]);
         assert_eq!((p.episode.max_steps, p.eval.max_steps), (TRAIN_MAX_STEPS, EVAL_MAX_STEPS));
         assert!(p.episode.success_reward > 0.0 && p.learner.rmsprop_eps == RMSPROP_EPS);

@@ -9,6 +9,7 @@
 //! two traits, so the loop is tested with in-memory ones.
 
 pub mod envs;
+pub mod process;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -123,7 +124,7 @@ pub fn make_envs(
 }
 
 /// What an actor has done so far.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct ActorStats {
     /// Environment steps taken.
     pub steps: u64,

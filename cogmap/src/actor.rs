@@ -6,19 +6,13 @@
 //! `--exit-on-stdin-eof`, when its standard input closes: how `cogmap train` stops its actors).
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cogmap_actor::{Actor, ActorConfig, EnvServerAddr, LocalEnvs, RemoteConfig, RemoteEnvs, episode_seed, make_envs};
-use cogmap_rollout::eval::load_houses;
-use cogmap_rollout::obs::PlaneSpec;
-use cogmap_rollout::predicted::{Predictor, PredictorPaths};
-use cogmap_sim::procgen::Split;
-use cogmap_transport::grpc::{DEFAULT_MAX_WEIGHT_BYTES, GrpcChunkSink, GrpcSinkConfig, GrpcWeightSource};
-use cogmap_transport::ipc::{IpcChunkSink, IpcSinkConfig, IpcWeightSource};
-use cogmap_transport::{ChunkSink, Reconnect, WeightSource};
+use cogmap_actor::EnvServerAddr;
+use cogmap_actor::process::{LearnerAddr, ProcessConfig};
+use cogmap_rollout::predicted::PredictorPaths;
 
 use cogmap_experiments::signals;
 
@@ -79,123 +73,36 @@ pub struct ActorArgs {
 pub fn run_actor(args: ActorArgs) -> Result<()> {
     let preset = args.config.resolve(&[])?;
     preset.check_networks(args.mapper.is_some())?;
-    let policy = preset.learner.policy.clone();
-    let houses = args.houses.unwrap_or(preset.train_houses);
-    let envs = args.envs.unwrap_or(preset.envs_per_actor);
-    let incarnation = match args.incarnation {
-        Some(i) => i,
-        None => SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64),
-    };
-    let cfg = ActorConfig {
-        actor_id: args.id,
-        incarnation,
-        chunk_steps: preset.chunk_steps,
-        seed: args.seed,
-        policy: policy.clone(),
-        weight_seed: preset.learner.seed,
-        obs: PlaneSpec::default(),
-    };
-    let predicted = PredictorPaths::pair(args.mapper.clone(), args.segmenter.clone());
-    let predictor = match &predicted {
-        Some(paths) => Some(Arc::new(
-            Predictor::load(paths, &policy, &cfg.obs).context("loading the predicted representations' networks")?,
-        )),
-        None => None,
-    };
-    let representation = if predictor.is_some() { "predicted" } else { "ground_truth" };
-    let memo = predictor.clone();
-    let servers: Vec<EnvServerAddr> = args
-        .env_grpc
-        .iter()
-        .map(|a| EnvServerAddr::Grpc(a.clone()))
-        .chain(args.env_ipc.iter().map(|n| EnvServerAddr::Ipc(n.clone())))
-        .collect();
-    let mut actor = if servers.is_empty() {
-        let worlds = load_houses(Split::Train, preset.train_first, houses).context("generating the training houses")?;
-        let envs =
-            make_envs(&worlds, &policy, &preset.episode, envs, args.id, args.seed).context("building environments")?;
-        match predictor {
-            Some(p) => Actor::with_envs(cfg.clone(), Box::new(LocalEnvs::predicted(envs, policy, cfg.obs, p))),
-            None => Actor::new(cfg, envs),
-        }
-        .context("building the actor")?
-    } else {
-        let remote = RemoteEnvs::connect_with(
-            RemoteConfig {
-                servers,
-                envs,
-                houses,
-                first_house: preset.train_first,
-                episode: preset.episode.clone(),
-                seed: episode_seed(args.seed, args.id),
-                policy,
-                obs: cfg.obs,
-                predicted,
-                reconnect: Reconnect {
-                    min_delay: Duration::from_millis(50),
-                    max_delay: Duration::from_secs(2),
-                    give_up_after: Duration::from_secs(30),
-                },
-                ipc_timeout: Duration::from_secs(120),
-            },
-            predictor,
-        )
-        .context("creating the environments on the env-servers")?;
-        Actor::with_envs(cfg, Box::new(remote)).context("building the actor")?
-    };
-
-    let stop = signals::stop_flag(args.exit_on_stdin_eof)?;
-
-    let reconnect = Reconnect {
-        min_delay: Duration::from_millis(20),
-        max_delay: Duration::from_secs(1),
-        give_up_after: Duration::from_secs(3),
-    };
-    let (mut sink, mut weights): (Box<dyn ChunkSink>, Box<dyn WeightSource>) = match (&args.ipc, &args.grpc) {
-        (Some(name), None) => {
-            let cfg = IpcSinkConfig {
-                actor_id: args.id,
-                incarnation,
-                reconnect: reconnect.clone(),
-                ..IpcSinkConfig::default()
-            };
-            (
-                Box::new(IpcChunkSink::new(name, cfg).context("iceoryx2 chunk sink")?),
-                Box::new(IpcWeightSource::new(name, 0, reconnect.clone()).context("iceoryx2 weight source")?),
-            )
-        }
-        (None, Some(addr)) => {
-            let cfg = GrpcSinkConfig {
-                actor_id: args.id,
-                incarnation,
-                reconnect: reconnect.clone(),
-                ..GrpcSinkConfig::default()
-            };
-            (
-                Box::new(GrpcChunkSink::new(addr, cfg).context("gRPC chunk sink")?),
-                Box::new(
-                    GrpcWeightSource::new(addr, args.id, 0, reconnect.clone(), DEFAULT_MAX_WEIGHT_BYTES)
-                        .context("gRPC weight source")?,
-                ),
-            )
-        }
+    let learner = match (&args.ipc, &args.grpc) {
+        (Some(name), None) => LearnerAddr::Ipc(name.clone()),
+        (None, Some(addr)) => LearnerAddr::Grpc(addr.clone()),
         _ => bail!("give exactly one of --ipc NAME and --grpc ADDR"),
     };
-    let env_source = actor.env_source();
-    tracing::info!(id = args.id, incarnation, houses, envs = %env_source, representation, "actor running");
-    let stats = actor.run(sink.as_mut(), weights.as_mut(), &stop, args.max_rounds, &reconnect).context("actor loop")?;
-    let memo = memo.map(|p| p.memo_stats());
-    tracing::info!(?stats, ?memo, "actor stopped");
-    println!(
-        "{}",
-        serde_json::json!({
-            "actor_id": args.id, "incarnation": incarnation, "steps": stats.steps, "episodes": stats.episodes,
-            "successes": stats.successes, "chunks_sent": stats.chunks_sent, "chunks_lost": stats.chunks_lost,
-            "weight_updates": stats.weight_updates, "weight_version": actor.weight_version(),
-            "envs": env_source, "env_restarts": stats.env_restarts, "steps_discarded": stats.steps_discarded,
-            "representation": representation,
-            "prediction_memo": memo.map(|m| serde_json::json!({"hits": m.hits, "misses": m.misses, "entries": m.entries})),
-        })
-    );
+    let cfg = ProcessConfig {
+        learner,
+        id: args.id,
+        incarnation: args
+            .incarnation
+            .unwrap_or_else(|| SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)),
+        seed: args.seed,
+        envs: args.envs.unwrap_or(preset.envs_per_actor),
+        first_house: preset.train_first,
+        houses: args.houses.unwrap_or(preset.train_houses),
+        episode: preset.episode.clone(),
+        chunk_steps: preset.chunk_steps,
+        policy: preset.learner.policy.clone(),
+        weight_seed: preset.learner.seed,
+        env_servers: args
+            .env_grpc
+            .iter()
+            .map(|a| EnvServerAddr::Grpc(a.clone()))
+            .chain(args.env_ipc.iter().map(|n| EnvServerAddr::Ipc(n.clone())))
+            .collect(),
+        predicted: PredictorPaths::pair(args.mapper.clone(), args.segmenter.clone()),
+        max_rounds: args.max_rounds,
+    };
+    let stop = signals::stop_flag(args.exit_on_stdin_eof)?;
+    let report = cogmap_actor::process::run(&cfg, &stop).context("the actor")?;
+    println!("{}", serde_json::to_string(&report).context("encoding the report")?);
     Ok(())
 }

@@ -24,9 +24,35 @@ pub fn positive_secs(s: &str) -> Result<f64, String> {
     }
 }
 
+/// Parses a `HOST:PORT` listen or connect address; the host may be a name (resolved when used), an
+/// IPv4 address or a bracketed IPv6 address.
+pub fn host_port(s: &str) -> Result<String, String> {
+    let Some((host, port)) = s.rsplit_once(':') else {
+        return Err(format!("{s:?} is not HOST:PORT"));
+    };
+    if host.is_empty() {
+        return Err(format!("{s:?} has no host (e.g. 0.0.0.0:{port} for every interface)"));
+    }
+    if host.contains(':') && !(host.starts_with('[') && host.ends_with(']')) {
+        return Err(format!("{s:?}: an IPv6 host goes in brackets, e.g. [::1]:{port}"));
+    }
+    port.parse::<u16>().map_err(|_| format!("{s:?}: {port:?} is not a port number (0-65535)"))?;
+    Ok(s.to_string())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn host_ports_take_names_and_refuse_junk() {
+        for good in ["localhost:50051", "127.0.0.1:0", "envhost:1", "[::1]:9000", "env-server.default.svc:50051"] {
+            assert_eq!(host_port(good).as_deref(), Ok(good));
+        }
+        for bad in ["localhost", ":80", "host:http", "host:70000", "::1:80", ""] {
+            assert!(host_port(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn counts_and_durations_refuse_zero_and_junk() {

@@ -6,9 +6,10 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use cogmap_dataset::Kind;
+use cogmap_experiments::config;
 use cogmap_models::nets::planner::FuserKind;
-use cogmap_pretrain::preset::{Overrides, Preset, default_run, plan, run_plan};
-use cogmap_pretrain::{EpisodeOptions, Progress, run};
+use cogmap_pretrain::preset::{Overrides, Preset, PretrainConfig, default_run, plan};
+use cogmap_pretrain::{EpisodeOptions, Progress};
 
 /// The planner's fuser on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -24,16 +25,23 @@ pub enum FuserArg {
 pub struct PretrainArgs {
     /// The network: mapper, segmenter or planner.
     pub net: String,
-    /// The dataset directory (written by `cogmap dataset`); not needed with --preset.
-    #[arg(long, required_unless_present = "preset")]
+    /// The dataset directory (written by `cogmap dataset`); not needed with --preset or --config.
+    #[arg(long, required_unless_present_any = ["preset", "config"])]
     pub data: Option<PathBuf>,
     /// The output directory: checkpoint, curve, result; a re-run resumes from its checkpoint.
     #[arg(long)]
     pub out: PathBuf,
     /// Run a whole preset pipeline (quick: dataset + training + validation in at most 30 min on
     /// 2 cores; full: longer, more data); its dataset goes to OUT/data.
-    #[arg(long, conflicts_with = "data")]
+    #[arg(long, conflicts_with_all = ["data", "config"])]
     pub preset: Option<String>,
+    /// A run config in TOML (every run writes its own to OUT/config.toml); --data replaces its
+    /// dataset directory.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Change one key of the config (repeatable), e.g. `--set run.train.lr=0.001`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
     /// Training steps.
     #[arg(long)]
     pub steps: Option<u64>,
@@ -94,21 +102,36 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         temperature: args.temperature,
     };
-    let mut bars = cogmap_experiments::progress::Bars::default();
-    let result = match (&args.preset, &args.data) {
-        (Some(name), _) => {
+    let mut base = match (&args.config, &args.preset, &args.data) {
+        (Some(path), _, data) => {
+            let table = config::read_table(path)?;
+            let mut c: PretrainConfig =
+                config::resolve_table(table, &[]).with_context(|| format!("config {}", path.display()))?;
+            if let Some(d) = data {
+                c.dataset = None;
+                c.run.data = d.clone();
+            }
+            c
+        }
+        (None, Some(name), _) => {
             let preset: Preset = name.parse()?;
-            let mut p = plan(kind, preset, &args.out);
-            overrides.apply(&mut p.run);
-            run_plan(&p, &mut bars).with_context(|| format!("pretrain {kind} --preset {name}"))?
+            let p = plan(kind, preset, &args.out);
+            PretrainConfig { dataset: Some(p.dataset), run: p.run }
         }
-        (None, Some(data)) => {
-            let mut cfg = default_run(kind, data.clone(), args.out.clone());
-            overrides.apply(&mut cfg);
-            run(&cfg, &mut bars).with_context(|| format!("pretrain {kind} on {}", data.display()))?
+        (None, None, Some(data)) => {
+            PretrainConfig { dataset: None, run: default_run(kind, data.clone(), args.out.clone()) }
         }
-        (None, None) => bail!("give --data DIR or --preset quick|full"),
-    };
+        (None, None, None) => bail!("give --data DIR, --preset quick|full or --config FILE"),
+    }
+    .with_out(&args.out);
+    overrides.apply(&mut base.run);
+    let sets: Vec<config::Set> =
+        args.sets.iter().map(|s| s.parse().with_context(|| format!("--set {s}"))).collect::<anyhow::Result<_>>()?;
+    let cfg: PretrainConfig = config::resolve_table(config::to_table(&base)?, &sets)?;
+    let cfg = cfg.with_out(&args.out);
+    config::write(&args.out, &cfg)?;
+    let mut bars = cogmap_experiments::progress::Bars::default();
+    let result = cfg.run(&mut bars).with_context(|| format!("pretrain {kind} into {}", args.out.display()))?;
     bars.end();
     println!("{}", serde_json::to_string(&result)?);
     Ok(())

@@ -1,16 +1,14 @@
 //! `cogmap env-server` and `cogmap env-client`: serve a pool of environments over gRPC (and
 //! iceoryx2), and drive one with random actions to check and measure it.
 
-use std::net::SocketAddr;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use cogmap_env_server::EnvServerConfig;
 use cogmap_env_server::client::{EnvClient, GrpcEnvClient};
-use cogmap_env_server::grpc::{ServerConfig, parse_split, serve_grpc};
+use cogmap_env_server::grpc::{ServerConfig, parse_split};
 use cogmap_env_server::ipc::{IpcEnvClient, IpcServerConfig};
-use cogmap_env_server::pool::{EnvPool, HouseSource, ObsSpec, PoolConfig};
+use cogmap_env_server::pool::{HouseSource, ObsSpec, PoolConfig};
 use cogmap_sim::episode::EpisodeConfig;
 use cogmap_sim::procgen::Split;
 use rand::{Rng, SeedableRng};
@@ -19,9 +17,10 @@ use rand_chacha::ChaCha8Rng;
 /// Arguments of `cogmap env-server`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EnvServerArgs {
-    /// Address the gRPC EnvService listens on.
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    pub grpc: SocketAddr,
+    /// Address the gRPC EnvService listens on (HOST:PORT; a host name such as localhost or a
+    /// compose service's name is resolved).
+    #[arg(long, default_value = "127.0.0.1:50051", value_parser = crate::args::host_port)]
+    pub grpc: String,
     /// Also serve clients on this host through iceoryx2 shared memory under this service name.
     #[arg(long)]
     pub ipc: Option<String>,
@@ -55,44 +54,18 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
     {
         tracing::warn!("could not size the worker pool to {} threads: {e}", args.threads);
     }
-    let config = ServerConfig {
-        pool: PoolConfig { max_envs: args.max_envs, max_batch: args.max_batch, ..PoolConfig::default() },
-        lease: Duration::from_secs(args.lease_secs),
-        max_request_bytes: args.max_request_bytes,
-        ipc_service: args.ipc.clone(),
-        ..ServerConfig::default()
+    let cfg = EnvServerConfig {
+        grpc: args.grpc.clone(),
+        server: ServerConfig {
+            pool: PoolConfig { max_envs: args.max_envs, max_batch: args.max_batch, ..PoolConfig::default() },
+            lease: Duration::from_secs(args.lease_secs),
+            max_request_bytes: args.max_request_bytes,
+            ..ServerConfig::default()
+        },
+        ipc: args.ipc.clone(),
+        ipc_server: IpcServerConfig { max_clients: args.max_ipc_clients, ..IpcServerConfig::default() },
     };
-    let pool = Arc::new(EnvPool::new(config.pool.clone()));
-    let listener = tokio::net::TcpListener::bind(args.grpc)
-        .await
-        .with_context(|| format!("cannot listen on {} for gRPC", args.grpc))?;
-    let addr = listener.local_addr().context("the gRPC listener has no local address")?;
-
-    // ---- IPC CALL SITE: the iceoryx2 transport runs on its own thread over the same pool. ----
-    let ipc_stop = Arc::new(AtomicBool::new(false));
-    let (ipc_ended_tx, ipc_ended_rx) = tokio::sync::oneshot::channel::<String>();
-    let ipc_thread = match &args.ipc {
-        Some(name) => {
-            let (name, pool, stop) = (name.clone(), pool.clone(), ipc_stop.clone());
-            let ipc_config = IpcServerConfig { max_clients: args.max_ipc_clients, ..IpcServerConfig::default() };
-            let max_clients = ipc_config.max_clients;
-            tracing::info!(service = %name, max_clients, "env-server serving iceoryx2 shared memory");
-            let thread = std::thread::Builder::new().name("ipc-server".into()).spawn(move || {
-                let result = cogmap_env_server::ipc::serve_ipc_with(&name, pool, stop, &ipc_config);
-                let _ = ipc_ended_tx.send(match &result {
-                    Ok(()) => "stopped".to_string(),
-                    Err(e) => e.to_string(),
-                });
-                result
-            });
-            Some(thread.context("cannot start the iceoryx2 server thread")?)
-        }
-        None => None,
-    };
-    // -------------------------------------------------------------------------------------------
-
     let stdin_closed = if args.exit_on_stdin_eof { Some(watch_stdin_eof()?) } else { None };
-    tracing::info!(%addr, max_envs = args.max_envs, threads = rayon::current_num_threads(), "env-server listening (gRPC)");
     let shutdown = async {
         let stdin_closed = async {
             match stdin_closed {
@@ -103,12 +76,6 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
                 None => std::future::pending::<()>().await,
             }
         };
-        let ipc_ended = async {
-            match ipc_ended_rx.await {
-                Ok(why) => tracing::error!("the iceoryx2 server ended ({why}); shutting down"),
-                Err(_) => std::future::pending::<()>().await,
-            }
-        };
         tokio::select! {
             signal = tokio::signal::ctrl_c() => match signal {
                 Ok(()) => tracing::info!("Ctrl-C: shutting down"),
@@ -117,21 +84,12 @@ pub async fn run_env_server(args: EnvServerArgs) -> anyhow::Result<()> {
                     std::future::pending::<()>().await;
                 }
             },
-            () = ipc_ended => {}
             () = stdin_closed => {}
         }
     };
-    let served = serve_grpc(listener, pool, config, shutdown).await.context("the gRPC server failed");
-    ipc_stop.store(true, Ordering::SeqCst);
-    if let Some(thread) = ipc_thread {
-        match tokio::task::spawn_blocking(move || thread.join()).await {
-            Ok(Ok(Ok(()))) => {}
-            Ok(Ok(Err(e))) => return Err(anyhow::Error::new(e).context("the iceoryx2 server failed")),
-            _ => anyhow::bail!("the iceoryx2 server thread panicked"),
-        }
-    }
-    served?;
-    tracing::info!("env-server stopped");
+    let (addr, serving) = cogmap_env_server::server::bind(cfg, shutdown).await?;
+    tracing::info!(%addr, max_envs = args.max_envs, threads = rayon::current_num_threads(), "env-server listening (gRPC)");
+    serving.await?;
     Ok(())
 }
 

@@ -7,7 +7,9 @@ pub mod client;
 pub mod grpc;
 pub mod ipc;
 pub mod pool;
+pub mod server;
 
 pub use client::{ClientError, EnvClient, GrpcEnvClient, ServiceInfo};
 pub use grpc::{ServerConfig, ServiceError, serve_grpc};
 pub use pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
+pub use server::{EnvServerConfig, EnvServerError};

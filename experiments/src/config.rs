@@ -79,7 +79,7 @@ pub fn to_toml<T: Serialize>(value: &T) -> Result<String> {
 
 /// `value` as a TOML table. It goes through JSON text so that an `f32` keeps its shortest form
 /// (0.9, not 0.8999999761581421), and absent options (JSON null) are left out.
-fn to_table<T: Serialize>(value: &T) -> Result<toml::Table> {
+pub fn to_table<T: Serialize>(value: &T) -> Result<toml::Table> {
     let text = serde_json::to_string(value).context("encoding the config")?;
     let mut json: serde_json::Value = serde_json::from_str(&text).context("encoding the config")?;
     drop_nulls(&mut json);
@@ -135,14 +135,20 @@ fn from_table<T: DeserializeOwned>(table: toml::Table) -> Result<T> {
     })
 }
 
-/// toml's messages quote the offending line of the re-encoded text; the key says where it is.
+/// toml's messages quote the offending line of the re-encoded text; the key says where it is, so
+/// only the message's own words are kept.
 fn first_line(message: &str) -> String {
-    let m = message.trim();
-    m.lines()
-        .find(|l| !l.trim().is_empty() && !l.trim_start().starts_with('|') && !l.contains("-->"))
-        .unwrap_or(m)
-        .trim()
-        .to_string()
+    let words: Vec<&str> = message
+        .lines()
+        .map(str::trim)
+        .filter(|l| {
+            !l.is_empty()
+                && !l.starts_with('|')
+                && !l.starts_with("TOML parse error")
+                && !l.split_once('|').is_some_and(|(n, _)| n.trim().chars().all(|c| c.is_ascii_digit()))
+        })
+        .collect();
+    if words.is_empty() { message.trim().to_string() } else { words.join("; ") }
 }
 
 /// Reads the TOML file `path` as a table.

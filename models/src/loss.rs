@@ -143,6 +143,7 @@ impl Confusion {
 
 /// Hyper-parameters of the A3C loss (eq. 3.10 and the returns of eq. 3.4).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct A3cConfig {
     /// Discount factor gamma of the n-step returns.
     pub gamma: f32,

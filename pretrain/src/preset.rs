@@ -117,12 +117,45 @@ pub fn default_run(kind: Kind, data: PathBuf, out: PathBuf) -> RunConfig {
 }
 
 /// A preset: the dataset to write and the run on it.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Plan {
     /// The training dataset.
     pub dataset: DatasetSpec,
     /// The run (its `data` is `OUT/data`).
     pub run: RunConfig,
+}
+
+/// A pre-training run config (`OUT/config.toml`): a whole pipeline (a dataset to write, then the
+/// run on it), or a run on a dataset that exists.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    /// The dataset to write first (`None`: `run.data` exists already).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset: Option<DatasetSpec>,
+    /// The run.
+    pub run: RunConfig,
+}
+
+impl PretrainConfig {
+    /// The config's output directory moved to `out` (a pipeline's dataset goes along, to
+    /// `out/data`), so that a config repeats into a new directory.
+    pub fn with_out(mut self, out: &Path) -> Self {
+        if self.dataset.is_some() {
+            self.run.data = out.join("data");
+        }
+        self.run.out = out.to_path_buf();
+        self
+    }
+
+    /// Runs it: writes the dataset if the config has one, then trains.
+    pub fn run(&self, progress: &mut dyn Progress) -> Result<Value> {
+        match &self.dataset {
+            Some(dataset) => run_plan(&Plan { dataset: dataset.clone(), run: self.run.clone() }, progress),
+            None => run(&self.run, progress),
+        }
+    }
 }
 
 /// The plan of a preset for a network, writing into `out`.

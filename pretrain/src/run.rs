@@ -80,6 +80,7 @@ impl NetConfig {
 
 /// Held-out houses for validation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ValConfig {
     /// Held-out houses (indices `first_house ..` of `split`).
     pub houses: usize,
@@ -101,6 +102,7 @@ impl Default for ValConfig {
 
 /// The planner's episode evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EpisodeOptions {
     /// Episodes per setting (training houses, held-out houses).
     pub count: usize,
@@ -140,6 +142,7 @@ impl Default for EpisodeOptions {
 
 /// Everything a run needs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RunConfig {
     /// The dataset directory.
     pub data: PathBuf,

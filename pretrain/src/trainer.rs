@@ -46,6 +46,7 @@ pub trait Task {
 
 /// Hyper-parameters of a training run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     /// Optimizer steps in all.
     pub steps: u64,

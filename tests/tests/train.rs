@@ -1,7 +1,9 @@
-//! `cogmap learner` and `cogmap actor` as separate processes over iceoryx2: an actor killed with
-//! SIGKILL mid-stream costs only its in-flight chunks and training goes on; a learner restarted
-//! with `--resume` continues from its checkpoint's counters and the surviving actor reconnects by
-//! itself. Budgets are update counts, not times.
+//! cogmap's roles as separate processes of the `cogmap` executable: `cogmap learner` and `cogmap
+//! actor` over iceoryx2 (an actor killed with SIGKILL mid-stream costs only its in-flight chunks
+//! and training goes on; a learner restarted with `--resume` continues from its checkpoint's
+//! counters and the surviving actor reconnects by itself), `cogmap train` end to end through its
+//! env-server, its config round trip, its stop on SIGTERM, and the thesis study at test size.
+//! Budgets are update counts, not times.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::Path;
@@ -11,7 +13,7 @@ use std::time::{Duration, Instant};
 const DEADLINE: Duration = Duration::from_secs(120);
 
 fn cogmap() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_cogmap"))
+    Command::new(cogmap_tests::cogmap_exe())
 }
 
 fn learner(name: &str, out: &Path, max_updates: u64, resume: bool) -> Child {
@@ -132,6 +134,26 @@ fn train_through_env_server() {
     assert!(summary["total_updates"].as_u64().unwrap() >= 30, "{summary}");
     assert!(summary["total_frames"].as_u64().unwrap() > 0, "{summary}");
     assert!(out.join("summary.json").is_file());
+
+    // The run wrote its resolved config first; training again from it writes the same bytes, and
+    // the learner (which reads it) agrees.
+    let config = std::fs::read(out.join("config.toml")).unwrap();
+    let text = String::from_utf8(config.clone()).unwrap();
+    assert!(text.contains("name = \"tiny\"") && text.contains("[learner.a3c]"), "{text}");
+    let again = dir.path().join("again");
+    let config_path = out.join("config.toml").display().to_string();
+    let repeat = cogmap()
+        .args(["train", "--config", &config_path, "--max-updates", "2", "--local-envs", "--out"])
+        .arg(&again)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let repeated = finish(repeat);
+    assert_eq!(repeated["preset"], "tiny", "{repeated}");
+    assert_eq!(std::fs::read(again.join("config.toml")).unwrap(), config, "config.toml is not byte-identical");
+
     let probe = cogmap()
         .args(["env-client", "--ipc", &env_service, "--steps", "1", "--envs", "1"])
         .stdin(Stdio::null())
@@ -236,4 +258,93 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     // a second start keeps the finished runs instead of training again
     let second = finish_within(study(), Duration::from_secs(120));
     assert_eq!(second["runs"], summary["runs"]);
+}
+
+/// Bad run configs are refused with the key's name before anything is written.
+#[test]
+fn bad_configs_are_refused_by_key_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&[&str], &str); 4] = [
+        (&["--set", "learner.a3c.gammma=0.9"], "gammma"),
+        (&["--set", "episode.max_steps=\"long\""], "episode.max_steps"),
+        (&["--set", "envs_per_actor=0"], "envs_per_actor"),
+        (&["--gamma", "0.9", "--set", "chunk_steps=100000"], "chunk_steps"),
+    ];
+    for (i, (extra, key)) in cases.iter().enumerate() {
+        let out = dir.path().join(format!("run{i}"));
+        let output = cogmap()
+            .args(["train", "--preset", "tiny", "--out"])
+            .arg(&out)
+            .args(*extra)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{extra:?}");
+        let err = String::from_utf8_lossy(&output.stderr);
+        assert!(err.contains(key), "{extra:?}: {err}");
+        assert!(!out.exists(), "{extra:?} wrote {}", out.display());
+    }
+}
+
+/// `cogmap presets` lists the presets and `cogmap presets show` prints one that `--config` takes.
+#[test]
+fn presets_list_and_show_a_config_that_loads() {
+    let list = cogmap().arg("presets").output().unwrap();
+    assert!(list.status.success());
+    let text = String::from_utf8(list.stdout).unwrap();
+    for name in ["quick", "tiny", "thesis", "thesis-tiny", "thesis-s2-gt"] {
+        assert!(text.contains(name), "{text}");
+    }
+    let shown = cogmap().args(["presets", "show", "tiny"]).output().unwrap();
+    assert!(shown.status.success());
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tiny.toml"), &shown.stdout).unwrap();
+    let unknown = cogmap().args(["presets", "show", "nope"]).output().unwrap();
+    assert!(!unknown.status.success() && String::from_utf8_lossy(&unknown.stderr).contains("unknown preset"));
+    // The shown config drives a learner: it writes the same config back.
+    let out = dir.path().join("learner");
+    let name = format!("cogmap-presets-{}", std::process::id());
+    let learner = cogmap()
+        .args(["learner", "--ipc", &name, "--max-updates", "0", "--eval-every-secs", "0", "--config"])
+        .arg(dir.path().join("tiny.toml"))
+        .arg("--out")
+        .arg(&out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    finish(learner);
+    assert_eq!(std::fs::read(out.join("config.toml")).unwrap(), shown.stdout);
+}
+
+/// `cogmap env-server --grpc localhost:PORT` resolves the host name and serves.
+#[test]
+fn env_server_listens_on_a_host_name() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let mut server = cogmap()
+        .args(["env-server", "--grpc", &format!("localhost:{port}"), "--exit-on-stdin-eof"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let addr = format!("http://localhost:{port}");
+    let ok = loop {
+        let probe = cogmap()
+            .args(["env-client", "--addr", &addr, "--steps", "1", "--envs", "1"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        if probe.success() || start.elapsed() > DEADLINE {
+            break probe.success();
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    drop(server.stdin.take());
+    let _ = wait_output(server, DEADLINE);
+    assert!(ok, "no env-server answered at {addr}");
 }

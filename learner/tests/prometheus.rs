@@ -62,6 +62,7 @@ fn scrape_over_loopback() {
             average_length: 42.5,
             average_return: 0.5,
             episodes: 8,
+            ..EvalReport::default()
         },
     });
     server.count_eval_skipped();

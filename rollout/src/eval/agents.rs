@@ -1,0 +1,104 @@
+//! The policies the harness runs: the A3C policy network (greedy or sampled, on ground-truth or
+//! predicted representations), the uniform random baseline and the exact oracle.
+
+use candle_core::Device;
+use cogmap_models::nets::{Model, Policy, PolicyConfig};
+use cogmap_sim::episode::Env;
+use cogmap_sim::nav::Action;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Agent, EvalError};
+use crate::obs::{PlaneSpec, batch_input, ground_truth};
+use crate::predicted::Predictor;
+
+/// One seeded random stream per episode id, so that what an episode draws does not depend on
+/// which other episodes share its batches.
+#[derive(Clone, Debug)]
+pub struct Streams(Vec<ChaCha8Rng>);
+
+impl Streams {
+    /// Stream `i` seeded by `seeds[i]`.
+    pub fn new(seeds: impl IntoIterator<Item = u64>) -> Self {
+        Self(seeds.into_iter().map(ChaCha8Rng::seed_from_u64).collect())
+    }
+
+    /// The stream of episode `id`.
+    pub fn get(&mut self, id: usize) -> Result<&mut ChaCha8Rng, EvalError> {
+        self.0.get_mut(id).ok_or(EvalError::UnknownEpisode(id))
+    }
+}
+
+/// An index drawn from the probabilities `row` (the last one if rounding leaves `u` above the sum).
+pub fn draw(row: &[f32], rng: &mut ChaCha8Rng) -> u32 {
+    let u: f32 = rng.random();
+    let mut acc = 0.0;
+    for (a, &p) in row.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return a as u32;
+        }
+    }
+    row.len().saturating_sub(1) as u32
+}
+
+/// Uniformly random actions (the thesis's random baseline).
+#[derive(Clone, Debug)]
+pub struct RandomAgent(pub Streams);
+
+impl Agent for RandomAgent {
+    fn act(&mut self, ids: &[usize], _envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
+        ids.iter().map(|&i| Ok(Action::ALL[self.0.get(i)?.random_range(0..Action::ALL.len())])).collect()
+    }
+}
+
+/// The first optimal action of the exact oracle (the upper bound).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct OracleAgent;
+
+impl Agent for OracleAgent {
+    fn act(&mut self, _ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
+        Ok(envs.iter().map(|e| e.optimal_actions().first().copied().unwrap_or(Action::RotateLeft)).collect())
+    }
+}
+
+/// The A3C policy network on ground-truth planes, or on those `predictor` makes.
+pub struct NetworkAgent<'a> {
+    /// The network.
+    pub model: &'a Model<Policy>,
+    /// Its shape (what planes it takes).
+    pub config: &'a PolicyConfig,
+    /// How the ground-truth planes are made.
+    pub planes: &'a PlaneSpec,
+    /// Predicts the planes instead of the ground truth.
+    pub predictor: Option<&'a Predictor>,
+    /// `Some`: actions drawn from the softmax with these streams; `None`: the arg-max.
+    pub sampling: Option<Streams>,
+}
+
+impl NetworkAgent<'_> {
+    fn observe(&self, envs: &[&Env]) -> Result<Vec<Vec<Vec<f32>>>, EvalError> {
+        Ok(match self.predictor {
+            Some(p) => p.predict_envs(envs.iter().copied())?,
+            None => envs.iter().map(|e| ground_truth(e, self.config, self.planes)).collect::<Result<_, _>>()?,
+        })
+    }
+}
+
+impl Agent for NetworkAgent<'_> {
+    fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
+        let obs = self.observe(envs)?;
+        let out = self.model.net.forward(&batch_input(self.config, &obs, &Device::Cpu)?)?;
+        let picked: Vec<u32> = match &mut self.sampling {
+            Some(streams) => {
+                let probs = candle_nn::ops::softmax(&out.logits, 1)?.to_vec2::<f32>()?;
+                ids.iter()
+                    .zip(&probs)
+                    .map(|(&i, row)| Ok(draw(row, streams.get(i)?)))
+                    .collect::<Result<_, EvalError>>()?
+            }
+            None => out.logits.argmax(1)?.to_vec1::<u32>()?,
+        };
+        Ok(picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect())
+    }
+}

@@ -9,10 +9,11 @@
 use candle_core::Device;
 use cogmap_dataset::DatasetSpec;
 use cogmap_models::nets::{Model, Planner};
-use cogmap_pretrain::eval::{self, RandomPolicy};
 use cogmap_pretrain::planner::PlannerPolicy;
+use cogmap_pretrain::run::{harness, setting_episodes};
 use cogmap_pretrain::trainer::mix;
 use cogmap_pretrain::{EpisodeOptions, NetConfig, ValConfig};
+use cogmap_rollout::eval::{EvalReport, RandomAgent, Streams};
 use std::path::Path;
 
 fn main() {
@@ -33,31 +34,28 @@ fn main() {
     let model = Model::<Planner>::new(&cfg, 0, &device).unwrap();
     model.load(&out.join("checkpoint.safetensors")).unwrap();
     let opts = EpisodeOptions::default();
-    let camera = spec.sample.camera();
     let train_houses: Vec<u64> = spec.house_indices().collect();
     let val_houses: Vec<u64> = (val.first_house..val.first_house + val.houses as u64).collect();
+    let streams = |seed: u64| Streams::new((0..count).map(|i| mix(seed, i as u64)));
     for name in &settings {
-        let specs = match name.as_str() {
-            "train_houses" => eval::episode_specs(spec.split, &train_houses, count, mix(opts.seed, 1)),
-            "heldout_houses" => eval::episode_specs(val.split, &val_houses, count, mix(opts.seed, 2)),
+        let (worlds, specs) = match name.as_str() {
+            "train_houses" => setting_episodes(spec.split, &train_houses, count, mix(opts.seed, 1)).unwrap(),
+            "heldout_houses" => setting_episodes(val.split, &val_houses, count, mix(opts.seed, 2)).unwrap(),
             other => panic!("unknown setting {other}"),
         };
-        let worlds = eval::build_worlds(&specs).unwrap();
-        let mut random = RandomPolicy::new(mix(opts.seed, 17));
-        let r = eval::summarize(
-            &eval::run_episodes(&worlds, &specs, camera, opts.max_steps, &mut random, |_, _| {}).unwrap(),
-        );
+        let h = harness(&worlds, &spec, &opts);
+        let mut random = RandomAgent(streams(mix(opts.seed, 17)));
+        let r = EvalReport::from_episodes(&h.run(&specs, &mut random, &mut |_, _| {}).unwrap());
         for &t in &temps {
             let started = std::time::Instant::now();
-            let mut policy = PlannerPolicy::sampled(&model.net, &device, mix(opts.seed, 23), t);
-            let records = eval::run_episodes(&worlds, &specs, camera, opts.max_steps, &mut policy, |_, _| {}).unwrap();
-            let s = eval::summarize(&records);
+            let mut policy = PlannerPolicy::sampled(&model.net, &device, streams(mix(opts.seed, 23)), t);
+            let s = EvalReport::from_episodes(&h.run(&specs, &mut policy, &mut |_, _| {}).unwrap());
             println!(
                 "{}",
                 serde_json::json!({
                     "setting": name, "temperature": t, "episodes": s.episodes,
                     "success_rate": s.success_rate, "average_length": s.average_length,
-                    "success_average_length": s.success_average_length,
+                    "success_average_length": s.success_average_length, "spl": s.spl,
                     "random_success_rate": r.success_rate, "random_average_length": r.average_length,
                     "seconds": started.elapsed().as_secs_f64(),
                 })

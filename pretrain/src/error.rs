@@ -36,6 +36,9 @@ pub enum PretrainError {
     /// The simulator could not build a house or an episode.
     #[error("simulator: {0}")]
     Env(#[from] cogmap_sim::episode::EnvError),
+    /// An evaluation's episodes could not run.
+    #[error(transparent)]
+    Eval(#[from] cogmap_rollout::eval::EvalError),
     /// A house could not be generated.
     #[error("house generation: {0}")]
     Procgen(#[from] cogmap_sim::procgen::ProcgenError),

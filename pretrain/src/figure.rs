@@ -8,8 +8,10 @@ use std::path::Path;
 
 use candle_core::Device;
 use cogmap_models::nets::{Network, Planner};
-use cogmap_sim::category::{Category, num_classes};
-use cogmap_sim::render::{Camera, Pose};
+use cogmap_rollout::eval::EpisodeRecord;
+use cogmap_sim::category::num_classes;
+use cogmap_sim::episode::World;
+use cogmap_sim::render::Pose;
 use cogmap_sim::topdown::semantic_pyramid;
 use cogmap_sim::viz::{HouseMap, semantic_map_image, upscale};
 use image::{Rgb, RgbImage};
@@ -17,41 +19,35 @@ use serde_json::{Value, json};
 
 use crate::draw::{heat_map, paste, save_png};
 use crate::error::{PretrainError, Result};
-use crate::eval::{EpisodeRecord, Worlds, start_envs};
 use crate::planner::PlannerPolicy;
 
 const ZOOM: u32 = 5;
 const PAD: u32 = 6;
 
 /// Draws one episode's figure to `path` (creating its directory); returns the heat-map scales.
+/// `record` must hold its path (a harness that records paths) and `world` be its house.
 pub fn draw_episode(
     net: &Planner,
-    worlds: &Worlds,
+    world: &World,
     record: &EpisodeRecord,
-    camera: Camera,
     device: &Device,
     path: &Path,
 ) -> Result<Value> {
-    let envs = start_envs(worlds, &[record.spec], camera, 1)?;
-    let Some(env) = envs.first() else { return Err(PretrainError::Config("no episode to draw".into())) };
-    let world = env.world();
     let mut map = HouseMap::new(world.house(), world.scene());
-    if let Some(target) = Category::from_class_id(record.target_class) {
-        map.highlight(world.house(), target, [220, 30, 30]);
-    }
-    map.goals(&env.goals().states, [30, 170, 60]);
-    map.path(&record.trajectory, [40, 90, 230]);
-    if let (Some(&first), Some(&last)) = (record.trajectory.first(), record.trajectory.last()) {
+    map.highlight(world.house(), record.target, [220, 30, 30]);
+    map.goals(&record.goals, [30, 170, 60]);
+    map.path(&record.path, [40, 90, 230]);
+    if let (Some(&first), Some(&last)) = (record.path.first(), record.path.last()) {
         map.agent(last, [200, 40, 200]);
         map.agent(first, [240, 200, 20]);
     }
     let policy = PlannerPolicy::greedy(net, device);
-    let out = policy.outputs(&[env])?;
+    let out = policy.outputs_at(&[(world.scene().as_ref(), record.start, record.target.class_id())])?;
     let cells = net.config().map_size;
     let k = num_classes();
     let one = cells * cells * k;
     let mut raw = vec![0u8; 3 * one];
-    semantic_pyramid(world.scene(), Pose::from(env.state()), cells, &mut raw);
+    semantic_pyramid(world.scene(), Pose::from(record.start), cells, &mut raw);
     let tile = cells as u32 * ZOOM;
     let grid_w = 3 * tile + 4 * PAD;
     let grid_h = 3 * tile + 4 * PAD;

@@ -1,13 +1,13 @@
 //! Supervised pre-training of the mapper, the segmenter and the planner (thesis §3.2, §3.3, §4.3–4.4)
 //! on `cogmap_dataset` datasets, with validation on held-out houses, resumable checkpoints, learning
-//! curves, the planner's episode evaluation against the random baseline, and presets that run the
-//! whole pipeline (dataset, training, validation) on a small machine.
+//! curves, the planner's episode evaluation against the random baseline (through the shared
+//! harness of `cogmap_rollout::eval`), and presets that run the whole pipeline (dataset,
+//! training, validation) on a small machine.
 
 pub mod batch;
 pub mod curve;
 pub mod draw;
 pub mod error;
-pub mod eval;
 pub mod figure;
 pub mod mapper;
 pub mod planner;

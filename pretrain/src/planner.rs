@@ -1,26 +1,23 @@
 //! The planner's task (thesis §4.4): 3-scale egocentric semantic maps and a one-hot target to the
 //! oracle's action, trained with the cross-entropy of the set of optimal actions (the thesis uses
-//! the single expert action's; validation reports both); and the planner as a greedy policy over ground-truth
-//! semantic maps in simulator episodes.
+//! the single expert action's; validation reports both); and the planner as a policy over
+//! ground-truth semantic maps in the evaluation harness's episodes ([`cogmap_rollout::eval`]).
 
 use candle_core::{Device, Tensor};
 use cogmap_dataset::{NUM_ACTIONS, PlannerSamples};
 use cogmap_models::loss::{class_cross_entropy, set_cross_entropy};
 use cogmap_models::nets::planner::{PlannerInput, PlannerOutput};
 use cogmap_models::nets::{Model, Planner, PlannerConfig, one_hot};
+use cogmap_rollout::eval::{Agent, EvalError, Streams, draw};
 use cogmap_sim::episode::Env;
 use cogmap_sim::nav::{Action, State};
 use cogmap_sim::render::Pose;
 use cogmap_sim::scene::Scene;
 use cogmap_sim::topdown::semantic_pyramid;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use std::collections::BTreeMap;
 
 use crate::batch::{PlannerBatch, planner_batch};
 use crate::error::{PretrainError, Result};
-use crate::eval::Policy;
 use crate::trainer::{Metrics, Task};
 
 const EVAL_BATCH: usize = 128;
@@ -57,7 +54,6 @@ pub fn damp_value_iteration(model: &Model<Planner>, factor: f64) -> Result<()> {
     Ok(())
 }
 
-/// Arg-max actions of a batch of logits.
 /// The optimal-action sets of a batch as a (B, 6) f32 tensor of 0/1.
 fn optimal_sets(b: &PlannerBatch, device: &Device) -> Result<Tensor> {
     let sets: Vec<f32> = b.optimal.iter().map(|&o| f32::from(o)).collect();
@@ -65,6 +61,7 @@ fn optimal_sets(b: &PlannerBatch, device: &Device) -> Result<Tensor> {
     Ok(Tensor::from_vec(sets, (n, NUM_ACTIONS), device)?)
 }
 
+/// Arg-max actions of a batch of logits.
 fn argmax(logits: &Tensor) -> Result<Vec<u32>> {
     Ok(logits.argmax(1)?.to_vec1::<u32>()?)
 }
@@ -157,86 +154,94 @@ pub fn observe(scenes: &[(&Scene, State, u8)], classes: usize, cells: usize, dev
     Ok(PlannerInput { maps, target: one_hot(&targets, classes, device)? })
 }
 
-/// The planner as a policy on the ground-truth maps: greedy (the arg-max of its logits) or, with
-/// `sample`, drawing from its softmax with one seeded stream per episode. A memoryless greedy
-/// policy repeats itself wherever it is wrong twice in a row (turn left, turn right, ...); sampling
-/// is how the thesis's A3C policies act and breaks such loops.
+/// The planner as a policy on the ground-truth maps: greedy (the arg-max of its logits) or
+/// drawing from its softmax with one seeded stream per episode. A memoryless greedy policy repeats
+/// itself wherever it is wrong twice in a row (turn left, turn right, ...); sampling is how the
+/// thesis's A3C policies act and breaks such loops.
 pub struct PlannerPolicy<'a> {
     /// The network.
     pub net: &'a Planner,
     /// Where tensors live.
     pub device: Device,
-    /// `Some(seed)`: sample actions, episode `i` from a stream seeded by (`seed`, `i`).
-    pub sample: Option<u64>,
+    /// `Some`: sample actions, episode `i` from stream `i`; `None`: the arg-max.
+    pub sample: Option<Streams>,
     /// The softmax temperature of sampling: below 1 the policy follows its arg-max more often and
     /// still breaks loops.
     pub temperature: f64,
-    rngs: BTreeMap<usize, ChaCha8Rng>,
 }
 
 impl<'a> PlannerPolicy<'a> {
     /// The greedy policy of `net`.
     pub fn greedy(net: &'a Planner, device: &Device) -> Self {
-        Self { net, device: device.clone(), sample: None, temperature: 1.0, rngs: BTreeMap::new() }
+        Self { net, device: device.clone(), sample: None, temperature: 1.0 }
     }
 
     /// The policy sampling from `net`'s softmax at `temperature` (logits divided by it; must be
-    /// positive) with streams seeded by `seed`.
-    pub fn sampled(net: &'a Planner, device: &Device, seed: u64, temperature: f64) -> Self {
-        Self { net, device: device.clone(), sample: Some(seed), temperature, rngs: BTreeMap::new() }
+    /// positive) with the episodes' `streams`.
+    pub fn sampled(net: &'a Planner, device: &Device, streams: Streams, temperature: f64) -> Self {
+        Self { net, device: device.clone(), sample: Some(streams), temperature }
     }
 
-    /// The planner's outputs at the current states of `envs`.
-    pub fn outputs(&self, envs: &[&Env]) -> Result<PlannerOutput> {
+    /// The planner's outputs at given (scene, state, target class) triples.
+    pub fn outputs_at(&self, obs: &[(&Scene, State, u8)]) -> Result<PlannerOutput> {
         let cfg = cogmap_models::nets::Network::config(self.net);
-        let obs: Vec<(&Scene, State, u8)> =
-            envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect();
-        let input = observe(&obs, cfg.num_classes, cfg.map_size, &self.device)?;
+        let input = observe(obs, cfg.num_classes, cfg.map_size, &self.device)?;
         Ok(self.net.forward(&input)?)
     }
 
     /// The greedy actions at given (scene, state, target class) triples.
     pub fn actions_at(&self, obs: &[(&Scene, State, u8)]) -> Result<Vec<Action>> {
-        let cfg = cogmap_models::nets::Network::config(self.net);
         let mut out = Vec::with_capacity(obs.len());
         for chunk in obs.chunks(EVAL_BATCH) {
-            let input = observe(chunk, cfg.num_classes, cfg.map_size, &self.device)?;
-            let logits = self.net.forward(&input)?.logits;
+            let logits = self.outputs_at(chunk)?.logits;
             out.extend(argmax(&logits)?.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::MoveForward)));
+        }
+        Ok(out)
+    }
+
+    fn sampled_actions(&mut self, ids: &[usize], obs: &[(&Scene, State, u8)]) -> Result<Vec<Action>> {
+        let mut out = Vec::with_capacity(obs.len());
+        for (chunk, ids) in obs.chunks(EVAL_BATCH).zip(ids.chunks(EVAL_BATCH)) {
+            let logits = (self.outputs_at(chunk)?.logits / self.temperature)?;
+            let probs = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
+            let Some(streams) = &mut self.sample else { break };
+            for (row, &id) in probs.iter().zip(ids) {
+                out.push(Action::from_index(draw(row, streams.get(id)?)).unwrap_or(Action::MoveForward));
+            }
         }
         Ok(out)
     }
 }
 
-impl Policy for PlannerPolicy<'_> {
-    fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>> {
-        let obs: Vec<(&Scene, State, u8)> =
-            envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect();
-        let Some(seed) = self.sample else { return self.actions_at(&obs) };
-        let cfg = cogmap_models::nets::Network::config(self.net);
-        let mut out = Vec::with_capacity(obs.len());
-        for (chunk, ids) in obs.chunks(EVAL_BATCH).zip(ids.chunks(EVAL_BATCH)) {
-            let input = observe(chunk, cfg.num_classes, cfg.map_size, &self.device)?;
-            let logits = (self.net.forward(&input)?.logits / self.temperature)?;
-            let probs = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
-            for (row, &id) in probs.iter().zip(ids) {
-                let rng = self
-                    .rngs
-                    .entry(id)
-                    .or_insert_with(|| ChaCha8Rng::seed_from_u64(crate::trainer::mix(seed, id as u64)));
-                let u: f32 = rng.random();
-                let mut acc = 0.0;
-                let mut pick = row.len().saturating_sub(1);
-                for (a, &p) in row.iter().enumerate() {
-                    acc += p;
-                    if u < acc {
-                        pick = a;
-                        break;
-                    }
-                }
-                out.push(Action::from_index(pick as u32).unwrap_or(Action::MoveForward));
-            }
-        }
-        Ok(out)
+/// The ground-truth observations of episodes: (scene, state, target class).
+fn observations<'e>(envs: &[&'e Env]) -> Vec<(&'e Scene, State, u8)> {
+    envs.iter().map(|e| (e.world().scene().as_ref(), e.state(), e.target().class_id())).collect()
+}
+
+impl Agent for PlannerPolicy<'_> {
+    fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
+        let obs = observations(envs);
+        let actions = if self.sample.is_some() { self.sampled_actions(ids, &obs) } else { self.actions_at(&obs) };
+        actions.map_err(|e| EvalError::Policy(e.to_string().into()))
     }
+}
+
+/// The states of each episode's shortest path (start to the last state before the goal), with
+/// the oracle's optimal actions there: the held-out states on which action accuracy is measured.
+pub fn oracle_paths(envs: &[Env]) -> Vec<Vec<(State, Vec<Action>)>> {
+    envs.iter()
+        .map(|e| {
+            let nav = e.world().nav();
+            let oracle = &e.goals().oracle;
+            let mut s = e.state();
+            let mut out = Vec::new();
+            while oracle.distance(s).is_some_and(|d| d > 0) {
+                let opt = oracle.optimal_actions(nav, s);
+                let Some(&a) = opt.first() else { break };
+                out.push((s, opt));
+                s = nav.step(s, a).0;
+            }
+            out
+        })
+        .collect()
 }

@@ -9,19 +9,24 @@
 //! `curve.json`, `result.json`, and for the planner `episodes/*.png` with `episodes.json`.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::Device;
 use cogmap_dataset::{Dataset, DatasetSpec, Kind, SampleConfig, Samples, Split, sample_house};
 use cogmap_models::checkpoint;
 use cogmap_models::nets::{Mapper, MapperConfig, Model, Planner, PlannerConfig, Segmenter, SegmenterConfig};
-use cogmap_sim::render::Camera;
+use cogmap_rollout::eval::{
+    EpisodeRecord, EpisodeSpec, EvalReport, Harness, Lockstep, RandomAgent, Streams, round_robin,
+};
+use cogmap_sim::episode::{EpisodeConfig, World};
+use cogmap_sim::procgen::generate_split;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::error::{PretrainError, Result};
-use crate::eval::{self, EpisodeRecord, OraclePolicy, Policy, RandomPolicy, Summary, Worlds};
-use crate::planner::{PlannerPolicy, PlannerTask};
+use crate::planner::{PlannerPolicy, PlannerTask, oracle_paths};
 use crate::progress::Progress;
 use crate::trainer::{Task, TrainConfig, TrainOptions, Trained, mix, train};
 use crate::{curve, figure, mapper, segmenter};
@@ -375,7 +380,14 @@ fn train_and_draw<T: Task>(
 }
 
 /// Per-setting figures of the planner against the random baseline.
-fn setting_json(planner: &Summary, sampled: &Summary, random: &Summary, accuracy: f64, path_states: usize) -> Value {
+fn setting_json(
+    planner: &EvalReport,
+    sampled: &EvalReport,
+    random: &EvalReport,
+    accuracy: f64,
+    path_states: usize,
+) -> Value {
+    let ci = |r: &EvalReport| json!([round4(r.success_rate_ci.lo), round4(r.success_rate_ci.hi)]);
     json!({
         "sampled_success_rate": round4(sampled.success_rate),
         "sampled_average_length": round4(sampled.average_length),
@@ -390,24 +402,34 @@ fn setting_json(planner: &Summary, sampled: &Summary, random: &Summary, accuracy
         "random_success_average_length": round4(random.success_average_length),
         "average_min_steps": round4(planner.average_min_steps),
         "episodes": planner.episodes,
+        "spl": round4(planner.spl),
+        "sampled_spl": round4(sampled.spl),
+        "random_spl": round4(random.spl),
+        "success_rate_ci": ci(planner),
+        "sampled_success_rate_ci": ci(sampled),
+        "random_success_rate_ci": ci(random),
     })
 }
 
-/// Runs one setting: planner and random policy on the same episodes, and the planner's action
-/// accuracy on the states of the episodes' shortest paths.
+/// One seeded stream per episode, stream `i` seeded by (`seed`, `i`).
+fn streams(seed: u64, episodes: usize) -> Streams {
+    Streams::new((0..episodes).map(|i| mix(seed, i as u64)))
+}
+
+/// Runs one setting: planner (greedy and sampled) and random policy on the same episodes, and the
+/// planner's action accuracy on the states of the episodes' shortest paths.
 fn planner_setting(
     net: &Planner,
-    worlds: &Worlds,
-    (name, specs): (&str, &[eval::EpisodeSpec]),
-    camera: Camera,
+    harness: &Harness<'_>,
+    (name, specs): (&str, &[EpisodeSpec]),
     opts: &EpisodeOptions,
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Value, Vec<EpisodeRecord>)> {
     let mut policy = PlannerPolicy::greedy(net, device);
     // action accuracy along the oracle's paths of the same episodes
-    let envs = eval::start_envs(worlds, specs, camera, opts.max_steps)?;
-    let paths = eval::oracle_paths(&envs);
+    let envs = harness.start_envs(specs)?;
+    let paths = oracle_paths(&envs);
     let mut obs = Vec::new();
     let mut optimal = Vec::new();
     for (env, path) in envs.iter().zip(&paths) {
@@ -419,22 +441,50 @@ fn planner_setting(
     let chosen = policy.actions_at(&obs)?;
     let hits = chosen.iter().zip(&optimal).filter(|(a, opt)| opt.contains(a)).count();
     let accuracy = hits as f64 / obs.len().max(1) as f64;
-    progress.begin(&format!("{name}: planner episodes"), u64::from(opts.max_steps), 0);
-    let records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut policy, |t, active| {
-        progress.advance(t as u64, &format!("{active} running"));
-    })?;
-    progress.end();
-    let mut sampled = PlannerPolicy::sampled(net, device, mix(opts.seed, 23), opts.temperature);
-    progress.begin(&format!("{name}: sampled planner episodes"), u64::from(opts.max_steps), 0);
-    let sampled_records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut sampled, |t, active| {
-        progress.advance(t as u64, &format!("{active} running"));
-    })?;
-    progress.end();
-    let mut random = RandomPolicy::new(mix(opts.seed, 17));
-    let random_records = eval::run_episodes(worlds, specs, camera, opts.max_steps, &mut random, |_, _| {})?;
-    let (p, s, r) = (eval::summarize(&records), eval::summarize(&sampled_records), eval::summarize(&random_records));
+    let mut with_progress = |what: &str, agent: &mut dyn cogmap_rollout::eval::Agent| -> Result<Vec<EpisodeRecord>> {
+        progress.begin(&format!("{name}: {what} episodes"), u64::from(opts.max_steps), 0);
+        let records =
+            harness.run(specs, agent, &mut |t, active| progress.advance(t as u64, &format!("{active} running")))?;
+        progress.end();
+        Ok(records)
+    };
+    let records = with_progress("planner", &mut policy)?;
+    let mut sampled = PlannerPolicy::sampled(net, device, streams(mix(opts.seed, 23), specs.len()), opts.temperature);
+    let sampled_records = with_progress("sampled planner", &mut sampled)?;
+    let mut random = RandomAgent(streams(mix(opts.seed, 17), specs.len()));
+    let random_records = harness.run(specs, &mut random, &mut |_, _| {})?;
+    let (p, s, r) = (
+        EvalReport::from_episodes(&records),
+        EvalReport::from_episodes(&sampled_records),
+        EvalReport::from_episodes(&random_records),
+    );
     tracing::info!(setting = name, planner = ?p, sampled = ?s, random = ?r, accuracy, "planner episodes");
     Ok((setting_json(&p, &s, &r, accuracy, obs.len()), records))
+}
+
+/// The episodes of one setting: `count` episodes spread round-robin over `houses` of `split`,
+/// episode `i` seeded by (`seed`, `i`), with the worlds of the houses they use (built in parallel).
+pub fn setting_episodes(
+    split: Split,
+    houses: &[u64],
+    count: usize,
+    seed: u64,
+) -> Result<(Vec<Arc<World>>, Vec<EpisodeSpec>)> {
+    let used = &houses[..count.min(houses.len())];
+    let worlds =
+        used.par_iter().map(|&i| Ok(Arc::new(World::new(generate_split(split, i)?)?))).collect::<Result<Vec<_>>>()?;
+    Ok((worlds, round_robin(used.len(), count, |i| mix(seed, i as u64))))
+}
+
+/// The harness of the planner's episodes: all of a setting step together.
+pub fn harness<'a>(worlds: &'a [Arc<World>], spec: &DatasetSpec, opts: &EpisodeOptions) -> Harness<'a> {
+    Harness {
+        worlds,
+        camera: spec.sample.camera(),
+        episode: EpisodeConfig { max_steps: opts.max_steps, ..EpisodeConfig::default() },
+        lockstep: Lockstep::All,
+        record_paths: true,
+    }
 }
 
 /// The planner's episode evaluation: held-out episodes in the training houses and episodes in
@@ -447,26 +497,28 @@ fn evaluate_planner(
     progress: &mut dyn Progress,
 ) -> Result<Value> {
     let opts = &cfg.episodes;
-    let camera = spec.sample.camera();
     let train_houses: Vec<u64> = spec.house_indices().collect();
     let val_houses: Vec<u64> = (cfg.val.first_house..cfg.val.first_house + cfg.val.houses as u64).collect();
     let settings = [
-        ("train_houses", eval::episode_specs(spec.split, &train_houses, opts.count, mix(opts.seed, 1))),
-        ("heldout_houses", eval::episode_specs(cfg.val.split, &val_houses, opts.count, mix(opts.seed, 2))),
+        ("train_houses", spec.split, &train_houses, mix(opts.seed, 1)),
+        ("heldout_houses", cfg.val.split, &val_houses, mix(opts.seed, 2)),
     ];
     let mut out = serde_json::Map::new();
     let mut drawn = Vec::new();
-    for (name, specs) in &settings {
-        let worlds = eval::build_worlds(specs)?;
-        let (summary, records) = planner_setting(net, &worlds, (name, specs), camera, opts, device, progress)?;
+    for (name, split, houses, seed) in settings {
+        let (worlds, specs) = setting_episodes(split, houses, opts.count, seed)?;
+        let harness = harness(&worlds, spec, opts);
+        let (summary, records) = planner_setting(net, &harness, (name, &specs), opts, device, progress)?;
         for (i, r) in records.iter().take(opts.draw).enumerate() {
             let file = format!("{name}_{i}.png");
             let path = cfg.out.join("episodes").join(&file);
-            let info = figure::draw_episode(net, &worlds, r, camera, device, &path)?;
-            drawn.push(json!({ "file": file, "episode": r.spec, "target": r.target, "success": r.success,
-                "steps": r.steps, "min_steps": r.min_steps, "maps": info }));
+            let world = worlds.get(r.house.index).ok_or_else(|| PretrainError::Config("no house to draw".into()))?;
+            let info = figure::draw_episode(net, world, r, device, &path)?;
+            let episode = json!({ "split": r.house.split, "house": r.house.split_index, "seed": r.seed });
+            drawn.push(json!({ "file": file, "episode": episode, "target": r.target.name(), "success": r.success,
+                "steps": r.length, "min_steps": r.min_steps, "maps": info }));
         }
-        out.insert((*name).to_string(), summary);
+        out.insert(name.to_string(), summary);
     }
     out.insert("sampled_temperature".into(), json!(opts.temperature));
     if !drawn.is_empty() {
@@ -482,6 +534,8 @@ fn evaluate_planner(
             "average_length",
             "sampled_average_length",
             "random_average_length",
+            "spl",
+            "random_spl",
         ] {
             if let Some(v) = first.get(k) {
                 out.insert(k.to_string(), v.clone());
@@ -489,18 +543,4 @@ fn evaluate_planner(
         }
     }
     Ok(Value::Object(out))
-}
-
-/// Checks that the oracle policy succeeds in every episode (a sanity check of the evaluation
-/// itself; used by tests).
-pub fn oracle_success_rate(
-    worlds: &Worlds,
-    specs: &[eval::EpisodeSpec],
-    camera: Camera,
-    max_steps: u32,
-) -> Result<f64> {
-    let mut oracle = OraclePolicy;
-    let policy: &mut dyn Policy = &mut oracle;
-    let records = eval::run_episodes(worlds, specs, camera, max_steps, policy, |_, _| {})?;
-    Ok(eval::summarize(&records).success_rate)
 }

@@ -10,11 +10,14 @@ use candle_core::Device;
 use cogmap_dataset::{DatasetSpec, Kind, SampleConfig, Split, sample_house};
 use cogmap_models::nets::planner::FuserKind;
 use cogmap_models::nets::{Mapper, MapperConfig, Model, PlannerConfig, SegmenterConfig};
-use cogmap_pretrain::eval::{self, OraclePolicy, RandomPolicy};
 use cogmap_pretrain::mapper::MapperTask;
-use cogmap_pretrain::run::{CHECKPOINT_FILE, EpisodeOptions, NetConfig, RUN_FILE, RunConfig, ValConfig};
+use cogmap_pretrain::run::{
+    CHECKPOINT_FILE, EpisodeOptions, NetConfig, RUN_FILE, RunConfig, ValConfig, setting_episodes,
+};
 use cogmap_pretrain::trainer::{TrainConfig, TrainOptions, train};
 use cogmap_pretrain::{PretrainError, Silent, run};
+use cogmap_rollout::eval::{EvalReport, Harness, Lockstep, OracleAgent, RandomAgent, Streams};
+use cogmap_sim::episode::{EpisodeConfig, World};
 
 fn sample_cfg() -> SampleConfig {
     SampleConfig { image_size: 16, map_cells: 8, planner_cells: 8, ..SampleConfig::default() }
@@ -206,7 +209,7 @@ fn planner_run_reports_both_settings_and_draws_maps() {
     write_dataset(Kind::Planner, &data, 1, 16, sample_cfg());
     let out = dir.path().join("out");
     let result = run(&tiny_run(Kind::Planner, &data, &out), &mut Silent).unwrap();
-    for key in ["action_accuracy", "success_rate", "random_success_rate", "average_length"] {
+    for key in ["action_accuracy", "success_rate", "random_success_rate", "average_length", "spl"] {
         assert!(result[key].is_number(), "missing {key}: {result}");
         for setting in ["train_houses", "heldout_houses"] {
             assert!(result[setting][key].is_number(), "missing {setting}.{key}: {result}");
@@ -220,26 +223,96 @@ fn planner_run_reports_both_settings_and_draws_maps() {
     assert!(out.join("episodes").join("episodes.json").exists());
 }
 
+fn harness(worlds: &[std::sync::Arc<World>], max_steps: u32) -> Harness<'_> {
+    Harness {
+        worlds,
+        camera: sample_cfg().camera(),
+        episode: EpisodeConfig { max_steps, ..EpisodeConfig::default() },
+        lockstep: Lockstep::All,
+        record_paths: true,
+    }
+}
+
 #[test]
 fn oracle_always_succeeds_and_random_runs_the_same_episodes() {
-    let camera = sample_cfg().camera();
-    let specs = eval::episode_specs(Split::Train, &[0], 4, 11);
-    let worlds = eval::build_worlds(&specs).unwrap();
-    let oracle = eval::run_episodes(&worlds, &specs, camera, 500, &mut OraclePolicy, |_, _| {}).unwrap();
-    let s = eval::summarize(&oracle);
-    assert_eq!(s.success_rate, 1.0);
+    let (worlds, specs) = setting_episodes(Split::Train, &[0], 4, 11).unwrap();
+    let h = harness(&worlds, 500);
+    let oracle = h.run(&specs, &mut OracleAgent, &mut |_, _| {}).unwrap();
+    let s = EvalReport::from_episodes(&oracle);
+    assert_eq!((s.success_rate, s.spl), (1.0, 1.0));
     for r in &oracle {
         assert!(r.success);
-        assert_eq!(r.steps, r.min_steps, "the oracle takes a shortest path");
-        assert_eq!(r.trajectory.len() as u32, r.steps + 1);
+        assert_eq!(r.length, r.min_steps, "the oracle takes a shortest path");
+        assert_eq!(r.path.len() as u32, r.length + 1);
+        assert_eq!((r.house.split, r.house.split_index), (Some(Split::Train), Some(0)));
     }
-    let random = eval::run_episodes(&worlds, &specs, camera, 500, &mut RandomPolicy::new(2), |_, _| {}).unwrap();
+    let random = h.run(&specs, &mut RandomAgent(Streams::new([2, 3, 4, 5])), &mut |_, _| {}).unwrap();
     for (o, r) in oracle.iter().zip(&random) {
-        assert_eq!((o.spec, &o.target, o.min_steps), (r.spec, &r.target, r.min_steps));
-        assert_eq!(o.trajectory[0], r.trajectory[0], "same start state");
-        assert!(r.success || r.steps == 500);
+        assert_eq!((o.seed, o.target, o.min_steps, o.start), (r.seed, r.target, r.min_steps, r.start));
+        assert_eq!(o.path[0], r.path[0], "same start state");
+        assert!(r.success || r.length == 500);
     }
-    let again = eval::run_episodes(&worlds, &specs, camera, 500, &mut RandomPolicy::new(2), |_, _| {}).unwrap();
+    let again = h.run(&specs, &mut RandomAgent(Streams::new([2, 3, 4, 5])), &mut |_, _| {}).unwrap();
     assert_eq!(again, random, "the random baseline is seeded");
-    assert!(eval::summarize(&random).success_rate < 1.0 || random.iter().any(|r| r.steps > r.min_steps));
+    assert!(EvalReport::from_episodes(&random).success_rate < 1.0 || random.iter().any(|r| r.length > r.min_steps));
+}
+
+/// FNV-1a over the states of a path (x, y, heading as 32-bit words).
+fn path_hash(path: &[cogmap_sim::nav::State]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for s in path {
+        for v in [s.x as u32, s.y as u32, u32::from(s.heading)] {
+            h = (h ^ u64::from(v)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// The planner (greedy and sampled), random and oracle policies walk the same paths through the
+/// shared harness as through the planner's own episode loop that it replaced.
+#[test]
+fn the_planner_through_the_harness_walks_its_earlier_paths() {
+    use cogmap_models::nets::{COGMAP_CLASSES, Planner};
+    use cogmap_pretrain::planner::{PlannerPolicy, damp_value_iteration};
+    use cogmap_pretrain::trainer::mix;
+    use cogmap_rollout::eval::Agent;
+
+    let cfg = PlannerConfig { num_classes: COGMAP_CLASSES, ..PlannerConfig::tiny(FuserKind::TargetGated) };
+    let model = Model::<Planner>::new(&cfg, 5, &Device::Cpu).unwrap();
+    damp_value_iteration(&model, 0.25).unwrap();
+    let (worlds, specs) = setting_episodes(Split::Train, &[0, 1], 5, 11).unwrap();
+    let h = harness(&worlds, 40);
+    let streams = |seed: u64| Streams::new((0..5).map(|i| mix(seed, i)));
+    let mut policies: Vec<(&str, Box<dyn Agent>)> = vec![
+        ("greedy", Box::new(PlannerPolicy::greedy(&model.net, &Device::Cpu))),
+        ("sampled", Box::new(PlannerPolicy::sampled(&model.net, &Device::Cpu, streams(23), 0.7))),
+        ("random", Box::new(RandomAgent(streams(2)))),
+        ("oracle", Box::new(OracleAgent)),
+    ];
+    let want: [(&str, [u64; 5]); 4] = [
+        (
+            "greedy",
+            [0x8b58a73ff8e2e84d, 0x814684effe7539bb, 0x8145677759672948, 0xd21d2e57650ab35e, 0x7448b967f436f355],
+        ),
+        (
+            "sampled",
+            [0x4f53c745deb6ff3d, 0xb9bade05311a475b, 0x69de6b63f9744a7f, 0x8082ebf271350765, 0xa975a1fb1aee6d8c],
+        ),
+        (
+            "random",
+            [0xb4f49e74cc9d336f, 0x6120e47be99003f7, 0xd4b7451a38ad4275, 0x3aa4b614963fd2d7, 0xcc32d6be0fcf2a38],
+        ),
+        (
+            "oracle",
+            [0x0bcf3011e00e3646, 0xad46470aabe6b12f, 0x3405b349592b1942, 0x36daec3f4b384edc, 0xcafe4932ac242861],
+        ),
+    ];
+    for ((name, policy), (wname, hashes)) in policies.iter_mut().zip(want) {
+        assert_eq!(*name, wname);
+        let records = h.run(&specs, policy.as_mut(), &mut |_, _| {}).unwrap();
+        let targets: Vec<&str> = records.iter().map(|r| r.target.name()).collect();
+        assert_eq!(targets, ["bathtub", "bed", "microwave", "dining_table", "dresser"]);
+        assert_eq!(records.iter().map(|r| r.min_steps).collect::<Vec<_>>(), [51, 23, 41, 55, 10]);
+        assert_eq!(records.iter().map(|r| path_hash(&r.path)).collect::<Vec<_>>(), hashes, "{name}");
+    }
 }

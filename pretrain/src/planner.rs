@@ -199,12 +199,16 @@ impl<'a> PlannerPolicy<'a> {
         Ok(out)
     }
 
-    fn sampled_actions(&mut self, ids: &[usize], obs: &[(&Scene, State, u8)]) -> Result<Vec<Action>> {
+    fn sampled_actions(
+        &self,
+        ids: &[usize],
+        obs: &[(&Scene, State, u8)],
+        streams: &mut Streams,
+    ) -> Result<Vec<Action>> {
         let mut out = Vec::with_capacity(obs.len());
         for (chunk, ids) in obs.chunks(EVAL_BATCH).zip(ids.chunks(EVAL_BATCH)) {
             let logits = (self.outputs_at(chunk)?.logits / self.temperature)?;
             let probs = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
-            let Some(streams) = &mut self.sample else { break };
             for (row, &id) in probs.iter().zip(ids) {
                 out.push(Action::from_index(draw(row, streams.get(id)?)).unwrap_or(Action::MoveForward));
             }
@@ -221,7 +225,14 @@ fn observations<'e>(envs: &[&'e Env]) -> Vec<(&'e Scene, State, u8)> {
 impl Agent for PlannerPolicy<'_> {
     fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
         let obs = observations(envs);
-        let actions = if self.sample.is_some() { self.sampled_actions(ids, &obs) } else { self.actions_at(&obs) };
+        let actions = match self.sample.take() {
+            Some(mut streams) => {
+                let actions = self.sampled_actions(ids, &obs, &mut streams);
+                self.sample = Some(streams);
+                actions
+            }
+            None => self.actions_at(&obs),
+        };
         actions.map_err(|e| EvalError::Policy(e.to_string().into()))
     }
 }

@@ -125,8 +125,8 @@ pub fn write_snapshot(house: &House, opts: &SnapshotOptions, out: &Path) -> Resu
         s = world.nav().step(s, *a).0;
         states.push(s);
     }
-    let mut map = viz::HouseMap::new(&house, world.scene());
-    map.highlight(&house, target, [230, 20, 20]);
+    let mut map = viz::HouseMap::new(house, world.scene());
+    map.highlight(house, target, [230, 20, 20]);
     map.goals(&goals.states, [20, 170, 60]);
     map.path(&states, [30, 90, 230]);
     map.agent(start, [250, 200, 0]);

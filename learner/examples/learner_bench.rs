@@ -14,32 +14,15 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use cogmap_learner::{Learner, LearnerConfig, VtraceConfig};
 use cogmap_models::nets::PolicyConfig;
-use cogmap_rollout::{Chunk, ChunkHeader, EpisodeSummary, Plane};
+use cogmap_rollout::{Chunk, ChunkHeader};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// A random valid chunk of `steps` steps from actor 1 with this sequence number and version.
 fn chunk(cfg: &PolicyConfig, steps: usize, sequence: u64, version: u64, rng: &mut ChaCha8Rng) -> Chunk {
-    let planes = cfg
-        .inputs()
-        .into_iter()
-        .map(|(name, c, s)| Plane {
-            name: name.to_string(),
-            channels: c,
-            side: s,
-            data: (0..(steps + 1) * c * s * s).map(|_| f32::from(rng.random_bool(0.5))).collect(),
-        })
-        .collect();
-    let dones: Vec<bool> = (0..steps).map(|t| t == steps / 2).collect();
-    Chunk {
-        header: ChunkHeader { actor_id: 1, incarnation: 1, sequence, env_id: 0, weight_version: version },
-        planes,
-        actions: (0..steps).map(|_| rng.random_range(0..6)).collect(),
-        rewards: (0..steps).map(|_| rng.random_range(0.0..0.1)).collect(),
-        dones,
-        behaviour_logp: (0..steps).map(|_| -(6f32.ln())).collect(),
-        behaviour_values: vec![0.0; steps],
-        episodes: vec![EpisodeSummary { episode_return: 0.5, length: 40, success: true, min_steps: 12 }],
-    }
+    let mut c = Chunk::synthetic(cfg, steps, rng.random());
+    c.header = ChunkHeader { actor_id: 1, incarnation: 1, sequence, env_id: 0, weight_version: version };
+    c
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

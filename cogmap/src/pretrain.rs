@@ -129,6 +129,7 @@ pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
         args.sets.iter().map(|s| s.parse().with_context(|| format!("--set {s}"))).collect::<anyhow::Result<_>>()?;
     let cfg: PretrainConfig = config::resolve_table(config::to_table(&base)?, &sets)?;
     let cfg = cfg.with_out(&args.out);
+    cfg.check().with_context(|| format!("pretrain {kind}"))?;
     config::write(&args.out, &cfg)?;
     let mut bars = cogmap_experiments::progress::Bars::default();
     let result = cfg.run(&mut bars).with_context(|| format!("pretrain {kind} into {}", args.out.display()))?;

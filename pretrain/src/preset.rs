@@ -149,6 +149,19 @@ impl PretrainConfig {
         self
     }
 
+    /// What can be checked before anything is written: a run on an existing dataset is checked
+    /// whole ([`crate::run::check`]); a pipeline's run, whose dataset does not exist yet, by its
+    /// settings.
+    pub fn check(&self) -> Result<()> {
+        match &self.dataset {
+            Some(_) => {
+                self.run.train.validate()?;
+                self.run.episodes.validate()
+            }
+            None => crate::run::check(&self.run),
+        }
+    }
+
     /// Runs it: writes the dataset if the config has one, then trains.
     pub fn run(&self, progress: &mut dyn Progress) -> Result<Value> {
         match &self.dataset {

@@ -260,18 +260,34 @@ fn validation_samples(
     Ok(Samples::concat(parts)?)
 }
 
+/// The checks [`run`] makes before it writes anything: the settings, the dataset's kind, and an
+/// output directory that holds no other run.
+pub fn check(cfg: &RunConfig) -> Result<()> {
+    prepare(cfg).map(drop)
+}
+
+/// [`check`], keeping the opened dataset and the run's record.
+fn prepare(cfg: &RunConfig) -> Result<(Dataset, RunRecord)> {
+    cfg.train.validate()?;
+    cfg.episodes.validate()?;
+    let ds = open_dataset(&cfg.data, cfg.net.kind())?;
+    let record = RunRecord {
+        net: cfg.net.clone(),
+        data_spec: ds.spec().clone(),
+        val: cfg.val.clone(),
+        train: cfg.train.clone(),
+    };
+    check_out_dir(cfg, &record)?;
+    Ok((ds, record))
+}
+
 /// Runs the whole pipeline for an existing dataset and returns the result JSON (also written to
 /// `OUT/result.json`).
 pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
     let started = Instant::now();
-    cfg.train.validate()?;
-    cfg.episodes.validate()?;
     let kind = cfg.net.kind();
-    let ds = open_dataset(&cfg.data, kind)?;
-    let spec = ds.spec().clone();
-    let record =
-        RunRecord { net: cfg.net.clone(), data_spec: spec.clone(), val: cfg.val.clone(), train: cfg.train.clone() };
-    check_out_dir(cfg, &record)?;
+    let (ds, record) = prepare(cfg)?;
+    let spec = record.data_spec.clone();
     let train_samples = ds.load_all()?;
     let val_samples = validation_samples(kind, &cfg.val, &spec.sample, progress)?;
     std::fs::create_dir_all(&cfg.out).map_err(io(&cfg.out))?;

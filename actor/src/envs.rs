@@ -26,10 +26,11 @@ use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::{Env, EpisodeConfig};
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::Split;
+use cogmap_sim::seed::splitmix64;
 use cogmap_transport::Reconnect;
 use tonic::Code;
 
-use crate::{ActorError, mix, sleep_unless};
+use crate::{ActorError, sleep_unless};
 
 /// One environment's observation as the policy's input planes (one `Vec` per plane, in
 /// [`PolicyConfig::inputs`] order).
@@ -83,7 +84,7 @@ pub trait EnvBatch: Send {
 /// The default seed of the episodes of an actor: every environment `i` of actor `actor_id` is
 /// seeded with `env_seed(episode_seed(seed, actor_id), i)`, in process or on one env-server.
 pub fn episode_seed(seed: u64, actor_id: u64) -> u64 {
-    mix(seed ^ mix(actor_id))
+    splitmix64(seed ^ splitmix64(actor_id))
 }
 
 /// In-process environments (today's path: tests, and `cogmap actor` without an env-server).
@@ -439,7 +440,7 @@ impl RemoteEnvs {
             .map(|g| HouseSource::Split { split: Split::Train, index: first_house + g as u64 % houses })
             .collect();
         let base = self.cfg.seed.wrapping_add(k as u64);
-        let seed = if s.created == 0 { base } else { base ^ mix(s.created) };
+        let seed = if s.created == 0 { base } else { base ^ splitmix64(s.created) };
         let (conn, obs) = match &addr {
             EnvServerAddr::Grpc(a) => {
                 let rt = self.rt.as_ref().ok_or_else(|| ActorError::Config("no gRPC runtime".into()))?;

@@ -24,6 +24,7 @@ use cogmap_rollout::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyReplica
 use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::render::Camera;
+use cogmap_sim::seed::splitmix64;
 use cogmap_transport::{ChunkSink, Reconnect, TransportError, WeightSource};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -88,14 +89,6 @@ pub struct ActorConfig {
     pub weight_seed: u64,
     /// How ground-truth planes are made.
     pub obs: PlaneSpec,
-}
-
-/// SplitMix64 of `x`, to derive independent seeds.
-pub fn mix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
 }
 
 /// `count` environments over `worlds` (environment `i` in world `i % worlds.len()`), environment
@@ -190,7 +183,7 @@ impl Actor {
             return Err(ActorError::Config(format!("{} observations for {} environments", obs.len(), envs.len())));
         }
         let builders = (0..envs.len()).map(|_| ChunkBuilder::new(&cfg.policy, cfg.chunk_steps)).collect();
-        let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed ^ mix(cfg.actor_id)));
+        let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(cfg.seed ^ splitmix64(cfg.actor_id)));
         rng.set_stream(cfg.incarnation);
         Ok(Self { cfg, envs, obs, builders, replica, rng, sequence: 0, stats: ActorStats::default(), device })
     }

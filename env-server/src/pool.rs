@@ -249,12 +249,9 @@ impl std::fmt::Debug for EnvPool {
     }
 }
 
-/// The seed of environment `i` of a create call seeded with `seed` (splitmix64 of both).
+/// The seed of environment `i` of a create call seeded with `seed` (its SplitMix64 stream `i`).
 pub fn env_seed(seed: u64, i: u64) -> u64 {
-    let mut z = seed ^ i.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    cogmap_sim::seed::stream(seed, i)
 }
 
 fn build_world(source: &HouseSource) -> Result<World, String> {
@@ -808,5 +805,10 @@ mod tests {
         let seeds: BTreeSet<u64> = (0..1000).map(|i| env_seed(42, i)).collect();
         assert_eq!(seeds.len(), 1000);
         assert_ne!(env_seed(1, 0), env_seed(2, 0));
+        // the seeds env-servers have always given
+        assert_eq!(
+            [env_seed(42, 0), env_seed(42, 2), env_seed(7, 1000)],
+            [0xbdd7_3226_2feb_6e95, 0x5fd3_0d2f_cbef_75e3, 0x0d40_234e_cb0b_7f56]
+        );
     }
 }

@@ -159,12 +159,14 @@ impl History {
     }
 }
 
-/// Mixes a seed with a stream number (SplitMix64 finaliser), for independent seeded streams.
+/// Where pre-training's stream numbers start among a seed's SplitMix64 streams: stream `s` here is
+/// `seed::stream(seed, s + STREAM_BASE)`, i.e. `mix64(seed ^ (s * GOLDEN_GAMMA + 0x632b_e59b_d9b4_e019))`,
+/// which keeps every pre-training seed (and so the losses on fixed seeds) as it was.
+const STREAM_BASE: u64 = 0x9887_59b3_3723_a0f4;
+
+/// Mixes a seed with a stream number, for independent seeded streams.
 pub fn mix(seed: u64, stream: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(0x632b_e59b_d9b4_e019);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    cogmap_sim::seed::stream(seed, stream.wrapping_add(STREAM_BASE))
 }
 
 /// The endless, seeded order of training samples (see the module docs).
@@ -312,6 +314,16 @@ pub fn train<T: Task>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The seeds the pre-training streams had before they went through `cogmap_sim::seed`.
+    #[test]
+    fn mix_keeps_its_seeds() {
+        assert_eq!(
+            [mix(0, 0), mix(0, 1), mix(0, 23)],
+            [0x6db6_ca64_564d_aeaa, 0x5cc6_0547_7769_02ba, 0xd16e_b7f9_b150_b3c8]
+        );
+        assert_eq!(mix(12345, 1 << 48), 0x3091_ea75_d436_317b);
+    }
 
     #[test]
     fn order_is_a_pure_function_of_the_step_and_covers_each_epoch() {

@@ -15,6 +15,7 @@ use cogmap_sim::episode::{EnvError, EpisodeConfig, TargetSet, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
 use cogmap_sim::render::Camera;
+use cogmap_sim::seed::splitmix64 as mix;
 use cogmap_sim::{episode::Env, episode::GoalKind};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -184,14 +185,6 @@ pub enum EvalError {
 /// The worlds of houses `first..first + count` of `split` (e.g. `Split::Test` for new houses).
 pub fn load_houses(split: Split, first: u64, count: u64) -> Result<Vec<Arc<World>>, EvalError> {
     (first..first + count).map(|i| Ok(Arc::new(World::new(generate_split(split, i)?)?))).collect()
-}
-
-/// SplitMix64 of `x`, to derive independent seeds.
-fn mix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
 }
 
 /// Runs `cfg.episodes_per_house` episodes of `policy` in each world (all episodes of a house step

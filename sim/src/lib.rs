@@ -12,6 +12,7 @@ pub mod nav;
 pub mod procgen;
 pub mod render;
 pub mod scene;
+pub mod seed;
 pub mod topdown;
 pub mod util;
 pub mod viz;

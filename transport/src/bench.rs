@@ -6,6 +6,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 use crate::grpc::{GrpcChunkSink, GrpcServerConfig, GrpcWeightPublisher, serve_grpc};
 use crate::ipc::{IpcChunkServer, IpcChunkSink, IpcServerConfig};
 use crate::{Bytes, ChunkQueue, ChunkSink, ChunkSource, TransportError, percentile};
@@ -187,17 +190,10 @@ fn us(d: Option<Duration>) -> f64 {
     d.map_or(f64::NAN, |d| d.as_secs_f64() * 1e6)
 }
 
-/// A payload of `len` bytes from `seed` (not compressible, not all zero).
+/// A payload of `len` bytes from `seed` (ChaCha8's stream: not compressible, not all zero).
 pub fn payload(len: usize, seed: u64) -> Bytes {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut v = Vec::with_capacity(len);
-    while v.len() < len {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        let b = state.to_le_bytes();
-        v.extend_from_slice(&b[..(len - v.len()).min(8)]);
-    }
+    let mut v = vec![0; len];
+    ChaCha8Rng::seed_from_u64(seed).fill_bytes(&mut v);
     Bytes::from(v)
 }
 

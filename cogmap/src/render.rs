@@ -66,7 +66,7 @@ fn save(img: &image::RgbImage, path: &Path) -> anyhow::Result<()> {
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
         .with_context(|| format!("encoding {}", path.display()))?;
-    cogmap_sim::util::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
+    cogmap_fs::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `cogmap render`.
@@ -154,7 +154,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
         "actions": path.iter().map(|a| a.name()).collect::<Vec<_>>(),
     });
     let text = serde_json::to_string_pretty(&summary).context("encoding the summary")?;
-    cogmap_sim::util::write_atomic(&args.out.join("episode.json"), text.as_bytes()).context("writing episode.json")?;
+    cogmap_fs::write_atomic(&args.out.join("episode.json"), text.as_bytes()).context("writing episode.json")?;
     println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
     Ok(())
 }

@@ -317,12 +317,12 @@ pub fn run_study(args: &TrainArgs, study: Study) -> Result<()> {
     }
     let tables = tables(&runs);
     let path = args.out.join("tables.md");
-    cogmap_sim::util::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_fs::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     let summary =
         StudySummary { preset: study.name(), predicted: &predicted, runs, wall_seconds: wall.elapsed().as_secs_f64() };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = args.out.join("summary.json");
-    cogmap_sim::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_fs::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
     println!("{}", serde_json::to_string(&summary).context("encoding the summary")?);
     Ok(())
 }

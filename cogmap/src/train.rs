@@ -628,7 +628,7 @@ pub fn train_once(
     };
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = out.join("summary.json");
-    cogmap_sim::util::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_fs::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
     if let Err(e) = write_learning_curve(out) {
         tracing::warn!("no learning curve: {e:#}");
     }

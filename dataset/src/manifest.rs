@@ -7,7 +7,6 @@
 //! since every house is sampled from its own seeded generator, the result is byte-identical to an
 //! uninterrupted run.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -141,25 +140,9 @@ mod hex_u64 {
     }
 }
 
-/// Writes a file atomically: a hidden temporary file in the same directory, synced, then renamed.
+/// Writes a file atomically.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp"));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        DatasetError::io(path, e)
-    })
-}
-
-/// Whether a directory entry is one of `write`'s temporary files.
-fn is_temp(name: &str) -> bool {
-    name.starts_with('.') && name.ends_with(".tmp")
+    cogmap_fs::write_atomic(path, bytes).map_err(|e| DatasetError::io(path, e))
 }
 
 /// The shard file name of house position `i` (0-based within the spec).
@@ -236,7 +219,7 @@ pub fn write(spec: &DatasetSpec, dir: &Path, progress: &mut dyn FnMut(usize, usi
         let entries = std::fs::read_dir(dir).map_err(|e| DatasetError::io(dir, e))?;
         for entry in entries {
             let entry = entry.map_err(|e| DatasetError::io(dir, e))?;
-            if !is_temp(&entry.file_name().to_string_lossy()) {
+            if !cogmap_fs::is_temp_name(&entry.file_name().to_string_lossy()) {
                 return Err(DatasetError::NotADatasetDir(dir.to_path_buf()));
             }
         }

@@ -9,9 +9,7 @@
 //! [`CheckpointError`] that names the offending entry.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::safetensors::Load;
 use candle_core::{Device, Tensor, Var};
@@ -247,7 +245,7 @@ pub fn save_with(
     options: &SaveOptions<'_>,
 ) -> Result<(), CheckpointError> {
     let bytes = encode(kind, config, varmap, options)?;
-    write_atomic(path, &bytes).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+    cogmap_fs::write_atomic(path, &bytes).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
 }
 
 /// The bytes of a checkpoint (what [`save_with`] writes), e.g. to send weights over a wire.
@@ -528,32 +526,6 @@ impl Fnv {
     fn hex(&self) -> String {
         format!("{:016x}", self.state)
     }
-}
-
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Writes `bytes` to `path` atomically: a uniquely named temporary file beside it, synced, then
-/// renamed over it, so that a crash or a failed write never leaves a half-written file where a good
-/// one was.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp = dir.join(format!(".{name}.{}.{n}.tmp", std::process::id()));
-    write_via(&tmp, path, bytes)
-}
-
-fn write_via(tmp: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let result = (|| {
-        let mut f = std::fs::File::create(tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(tmp);
-    }
-    result
 }
 
 #[cfg(test)]
@@ -885,11 +857,8 @@ mod tests {
     fn failed_write_leaves_the_old_file_intact() {
         let dir = tmp();
         let path = dir.path().join("ckpt.safetensors");
-        write_atomic(&path, b"old contents").unwrap();
-        // The temp file cannot be created (its directory does not exist).
-        let bad_tmp = dir.path().join("no-such-dir").join("tmp");
-        assert!(write_via(&bad_tmp, &path, b"new contents").is_err());
-        assert_eq!(std::fs::read(&path).unwrap(), b"old contents");
+        save(&path, KIND, &config(), &net(1.0), None).unwrap();
+        let old = std::fs::read(&path).unwrap();
         // The rename fails (the target is a non-empty directory): the temp file is cleaned up.
         let target_dir = dir.path().join("target");
         std::fs::create_dir(&target_dir).unwrap();
@@ -903,9 +872,9 @@ mod tests {
         let mut names = names;
         names.sort();
         assert_eq!(names, ["ckpt.safetensors", "target"], "no temp file left");
-        assert_eq!(std::fs::read(&path).unwrap(), b"old contents");
-        // A successful write replaces the contents.
-        write_atomic(&path, b"new contents").unwrap();
-        assert_eq!(std::fs::read(&path).unwrap(), b"new contents");
+        assert_eq!(std::fs::read(&path).unwrap(), old);
+        // A successful save replaces the contents.
+        save(&path, KIND, &config(), &net(2.0), None).unwrap();
+        assert_ne!(std::fs::read(&path).unwrap(), old);
     }
 }

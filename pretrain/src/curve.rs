@@ -195,7 +195,7 @@ pub fn write_curve(history: &History, metric: &str, x_label: &str, png: &Path, j
     save_png(&img, png)?;
     let bytes =
         serde_json::to_vec_pretty(&data).map_err(|source| PretrainError::Json { path: json.to_path_buf(), source })?;
-    cogmap_sim::util::write_atomic(json, &bytes)
+    cogmap_fs::write_atomic(json, &bytes)
         .map_err(|source| PretrainError::Io { path: json.to_path_buf(), source })?;
     Ok(data)
 }

@@ -122,7 +122,7 @@ pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
         .map_err(|source| PretrainError::Image { path: path.to_path_buf(), source })?;
-    cogmap_sim::util::write_atomic(path, &bytes)
+    cogmap_fs::write_atomic(path, &bytes)
         .map_err(|source| PretrainError::Io { path: path.to_path_buf(), source })
 }
 

@@ -208,8 +208,7 @@ pub fn run_plan(plan: &Plan, progress: &mut dyn Progress) -> Result<Value> {
         let path = plan.run.out.join(crate::run::RESULT_FILE);
         let bytes =
             serde_json::to_vec_pretty(&result).map_err(|source| PretrainError::Json { path: path.clone(), source })?;
-        cogmap_sim::util::write_atomic(&path, &bytes)
-            .map_err(|source| PretrainError::Io { path: path.clone(), source })?;
+        cogmap_fs::write_atomic(&path, &bytes).map_err(|source| PretrainError::Io { path: path.clone(), source })?;
     }
     Ok(result)
 }

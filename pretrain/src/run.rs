@@ -172,7 +172,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PretrainError + '_ {
 fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
     let bytes =
         serde_json::to_vec_pretty(value).map_err(|source| PretrainError::Json { path: path.to_path_buf(), source })?;
-    cogmap_sim::util::write_atomic(path, &bytes).map_err(io(path))
+    cogmap_fs::write_atomic(path, &bytes).map_err(io(path))
 }
 
 /// Opens a dataset for `kind`, refusing a missing, corrupt or wrong-kind one.

@@ -274,7 +274,7 @@ impl House {
 
     /// Writes the house to `path` atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<(), HouseError> {
-        crate::util::write_atomic(path, self.to_json().as_bytes())
+        cogmap_fs::write_atomic(path, self.to_json().as_bytes())
             .map_err(|source| HouseError::Io { path: path.display().to_string(), source })
     }
 

@@ -14,5 +14,4 @@ pub mod render;
 pub mod scene;
 pub mod seed;
 pub mod topdown;
-pub mod util;
 pub mod viz;

@@ -76,7 +76,11 @@ pub enum DatasetError {
         reason: String,
     },
     /// A manifest of a format version this build does not read.
-    #[error("{}: dataset format version {found}, this build reads version {expected}", path.display())]
+    #[error(
+        "{}: dataset format version {found}, this build reads only version {expected}; regenerate the dataset \
+         with this build's `cogmap dataset`, into a new or emptied directory",
+        path.display()
+    )]
     FormatVersion {
         /// The manifest file.
         path: PathBuf,

@@ -22,8 +22,10 @@ use crate::samples::{MapperSamples, PlannerSamples, Samples, SegmenterSamples};
 use crate::shard;
 use crate::spec::DatasetSpec;
 
-/// The version of the manifest and shard format this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The version of the manifest and shard format this build writes and reads. Version 2: houses are
+/// seeded with SplitMix64 (version 1 mixed with a mistyped constant) and shards are checksummed
+/// with XXH64; a dataset of another version is refused and has to be written again.
+pub const FORMAT_VERSION: u32 = 2;
 /// The manifest's file name inside a dataset directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// How often `write` rewrites the manifest while shards arrive.

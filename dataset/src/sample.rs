@@ -13,6 +13,7 @@ use cogmap_sim::nav::{Action, State};
 use cogmap_sim::procgen::{Split, generate_split, house_seed};
 use cogmap_sim::render::{Frame, Pose, Renderer};
 use cogmap_sim::scene::Scene;
+use cogmap_sim::seed::splitmix64 as mix;
 use cogmap_sim::topdown::{free_space_map, semantic_pyramid};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -57,14 +58,6 @@ pub fn sample_house(
         Kind::Segmenter => sample_segmenter(&world, split, house_index, count, cfg, &mut rng).map(Samples::Segmenter),
         Kind::Planner => sample_planner(&world, split, house_index, count, cfg, &mut rng).map(Samples::Planner),
     }
-}
-
-/// SplitMix64's finaliser: a bijective mix of 64 bits.
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_4765_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 /// The generator of one house: its seed mixes the dataset seed, the kind and the house's own seed
@@ -383,7 +376,7 @@ fn planner_maps(scene: &Scene, state: State, cells: usize, scratch: &mut [u8], o
 mod tests {
     use super::*;
 
-    use cogmap_sim::nav::Oracle;
+    use cogmap_sim::nav::{BLOCK_HEIGHT, Oracle};
     use cogmap_sim::render::Frame;
 
     fn world(index: u64) -> World {
@@ -407,7 +400,7 @@ mod tests {
         let renderer = Renderer::new(w.scene().clone(), cfg.camera());
         let mut frames: [Frame; 4] = std::array::from_fn(|_| Frame::new(16, 16));
         let (hw, vp, mp) = (16 * 16, samples.views_per_sample(), samples.map_per_sample());
-        let mut occupied = 0;
+        let (mut occupied, mut free_at_agent) = (0, 0);
         for (i, d) in drawn.iter().enumerate() {
             assert!(d.jitter.is_none());
             renderer.render_cross_views(d.state, &mut frames);
@@ -420,13 +413,26 @@ mod tests {
                 }
             }
             let map = &samples.maps[i * mp..(i + 1) * mp];
-            // a 16-cell map of 1.6 m: the 4 cells around the centre touch the agent
-            for (r, c) in [(7, 7), (7, 8), (8, 7), (8, 8)] {
-                assert_eq!(map[r * 16 + c], MAP_FREE, "sample {i}: the agent's own cell is free");
+            // a 16-cell map of 1.6 m: the 4 cells around the centre touch the agent, and are free
+            // unless something overhangs it above the blocking height (a door's lintel)
+            let [x, y] = d.state.position();
+            let overhung = w.scene().boxes.iter().any(|b| {
+                b.min[2] >= BLOCK_HEIGHT
+                    && b.min[0] < x + 0.1
+                    && x - 0.1 < b.max[0]
+                    && b.min[1] < y + 0.1
+                    && y - 0.1 < b.max[1]
+            });
+            if !overhung {
+                free_at_agent += 1;
+                for (r, c) in [(7, 7), (7, 8), (8, 7), (8, 8)] {
+                    assert_eq!(map[r * 16 + c], MAP_FREE, "sample {i}: the agent's own cell is free");
+                }
             }
             occupied += map.iter().filter(|&&v| v == MAP_OCCUPIED).count();
         }
         assert!(occupied > 0, "walls and furniture show up as occupied");
+        assert!(free_at_agent > n / 2, "{free_at_agent} of {n} samples stand under nothing");
         // the four views of a state differ (they look in four directions)
         assert_ne!(samples.views[..3 * hw], samples.views[3 * hw..6 * hw]);
     }

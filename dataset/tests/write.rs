@@ -235,8 +235,28 @@ fn corrupt_missing_and_foreign_data_is_detected_on_open_and_load() {
     std::fs::write(dir.join(MANIFEST_FILE), "{ not json").unwrap();
     assert!(matches!(Dataset::open(&dir), Err(DatasetError::BadManifest { .. })));
     assert!(matches!(write(&s, &dir, &mut no_progress()), Err(DatasetError::BadManifest { .. })));
-    std::fs::write(dir.join(MANIFEST_FILE), text.replace("\"format_version\": 1", "\"format_version\": 99")).unwrap();
-    assert!(matches!(Dataset::open(&dir), Err(DatasetError::FormatVersion { found: 99, expected: 1, .. })));
+    std::fs::write(dir.join(MANIFEST_FILE), text.replace("\"format_version\": 2", "\"format_version\": 99")).unwrap();
+    assert!(matches!(Dataset::open(&dir), Err(DatasetError::FormatVersion { found: 99, expected: 2, .. })));
+}
+
+#[test]
+fn a_dataset_of_format_version_1_is_refused_with_a_message_to_regenerate_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    let s = spec(Kind::Mapper);
+    let mut m = write(&s, &dir, &mut no_progress()).unwrap();
+    assert_eq!(m.format_version, cogmap_dataset::FORMAT_VERSION);
+    m.format_version = 1;
+    store_manifest(&dir, &m);
+    let before = files(&dir);
+    let err = Dataset::open(&dir).unwrap_err();
+    assert!(matches!(err, DatasetError::FormatVersion { found: 1, expected: 2, .. }), "{err}");
+    let text = err.to_string();
+    assert!(text.contains("format version 1") && text.contains("regenerate the dataset"), "{text}");
+    // resuming the old dataset is refused the same way, and leaves it untouched
+    let err = write(&s, &dir, &mut no_progress()).unwrap_err();
+    assert!(matches!(err, DatasetError::FormatVersion { found: 1, .. }), "{err}");
+    assert_eq!(files(&dir), before);
 }
 
 #[test]

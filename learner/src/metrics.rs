@@ -1,7 +1,7 @@
 //! Training metrics: a [`Metrics`] accumulator fed with the learner's outcomes, periodic
 //! [`MetricsSnapshot`]s (rates and means over the window since the previous snapshot), and three
 //! sinks: JSON lines, CSV (both appended and flushed per snapshot) and TensorBoard event files
-//! (tfrecord framing with masked CRC-32C around hand-encoded `Event` protobufs).
+//! (tfrecord framing with masked CRC-32C around TensorBoard's `Event` protobufs, encoded by prost).
 //!
 //! Time is passed in by the caller (seconds on any monotonic clock), so that the accumulator is a
 //! pure function of its inputs and its tests do not depend on timing.
@@ -10,6 +10,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
+use prost::Message;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluator::EvalPoint;
@@ -407,10 +408,8 @@ impl EventWriter {
             }
         };
         let mut w = Self { path, file };
-        let mut event = Vec::new();
-        put_event_header(&mut event, wall_time, 0);
-        put_bytes_field(&mut event, 3, b"brain.Event:2");
-        w.write_record(&event)?;
+        let what = Some(tb::What::FileVersion("brain.Event:2".into()));
+        w.write_record(&tb::Event { wall_time, step: 0, what }.encode_to_vec())?;
         Ok(w)
     }
 
@@ -421,18 +420,12 @@ impl EventWriter {
 
     /// Writes one event with a `simple_value` summary per (tag, value) at `step`.
     pub fn write_scalars(&mut self, step: i64, wall_time: f64, scalars: &[(&str, f32)]) -> Result<(), MetricsError> {
-        let mut summary = Vec::new();
-        for (tag, value) in scalars {
-            let mut v = Vec::new();
-            put_bytes_field(&mut v, 1, tag.as_bytes());
-            v.push((2 << 3) | 5);
-            v.extend_from_slice(&value.to_le_bytes());
-            put_bytes_field(&mut summary, 1, &v);
-        }
-        let mut event = Vec::new();
-        put_event_header(&mut event, wall_time, step);
-        put_bytes_field(&mut event, 5, &summary);
-        self.write_record(&event)
+        let value = scalars
+            .iter()
+            .map(|&(tag, v)| tb::Value { tag: tag.to_string(), value: Some(tb::Simple::SimpleValue(v)) })
+            .collect();
+        let what = Some(tb::What::Summary(tb::Summary { value }));
+        self.write_record(&tb::Event { wall_time, step, what }.encode_to_vec())
     }
 
     /// Writes a snapshot's defined scalars as `learner/<name>` at step `updates`.
@@ -482,27 +475,59 @@ pub fn read_records(bytes: &[u8]) -> Result<Vec<&[u8]>, MetricsError> {
     Ok(out)
 }
 
-fn put_varint(out: &mut Vec<u8>, mut v: u64) {
-    while v >= 0x80 {
-        out.push((v as u8) | 0x80);
-        v >>= 7;
+/// The messages of TensorBoard's `event.proto` and `summary.proto` that scalar events use, with
+/// their field numbers (the other fields and `oneof` cases are left out).
+mod tb {
+    /// `tensorflow.Event`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Event {
+        /// Seconds since the Unix epoch.
+        #[prost(double, tag = "1")]
+        pub wall_time: f64,
+        /// The global step.
+        #[prost(int64, tag = "2")]
+        pub step: i64,
+        /// What the event carries.
+        #[prost(oneof = "What", tags = "3, 5")]
+        pub what: Option<What>,
     }
-    out.push(v as u8);
-}
 
-fn put_bytes_field(out: &mut Vec<u8>, field: u64, bytes: &[u8]) {
-    put_varint(out, (field << 3) | 2);
-    put_varint(out, bytes.len() as u64);
-    out.extend_from_slice(bytes);
-}
+    /// `Event.what`.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum What {
+        /// The file's first event: the format version, `brain.Event:2`.
+        #[prost(string, tag = "3")]
+        FileVersion(String),
+        /// Summaries of values.
+        #[prost(message, tag = "5")]
+        Summary(Summary),
+    }
 
-/// `Event.wall_time` (field 1, double) and `Event.step` (field 2, int64).
-fn put_event_header(out: &mut Vec<u8>, wall_time: f64, step: i64) {
-    out.push((1 << 3) | 1);
-    out.extend_from_slice(&wall_time.to_le_bytes());
-    if step != 0 {
-        out.push(2 << 3);
-        put_varint(out, step as u64);
+    /// `tensorflow.Summary`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Summary {
+        /// The values.
+        #[prost(message, repeated, tag = "1")]
+        pub value: Vec<Value>,
+    }
+
+    /// `tensorflow.Summary.Value`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Value {
+        /// The series' name.
+        #[prost(string, tag = "1")]
+        pub tag: String,
+        /// The value.
+        #[prost(oneof = "Simple", tags = "2")]
+        pub value: Option<Simple>,
+    }
+
+    /// `Summary.Value.value`, of which scalars need only one case.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum Simple {
+        /// A scalar.
+        #[prost(float, tag = "2")]
+        SimpleValue(f32),
     }
 }
 
@@ -593,48 +618,14 @@ mod tests {
         assert!(matches!(CsvWriter::append(dir.path().join("other.csv")), Err(MetricsError::CsvHeader { .. })));
     }
 
-    /// A minimal protobuf reader for the test: (field, wire type, payload) of each field.
-    fn fields(mut b: &[u8]) -> Vec<(u64, u8, Vec<u8>)> {
-        fn varint(b: &mut &[u8]) -> u64 {
-            let mut v = 0u64;
-            let mut shift = 0;
-            loop {
-                let byte = b[0];
-                *b = &b[1..];
-                v |= u64::from(byte & 0x7f) << shift;
-                if byte < 0x80 {
-                    return v;
-                }
-                shift += 7;
-            }
-        }
-        let mut out = Vec::new();
-        while !b.is_empty() {
-            let key = varint(&mut b);
-            let wire = (key & 7) as u8;
-            let payload = match wire {
-                0 => varint(&mut b).to_le_bytes().to_vec(),
-                1 => {
-                    let p = b[..8].to_vec();
-                    b = &b[8..];
-                    p
-                }
-                2 => {
-                    let n = varint(&mut b) as usize;
-                    let p = b[..n].to_vec();
-                    b = &b[n..];
-                    p
-                }
-                5 => {
-                    let p = b[..4].to_vec();
-                    b = &b[4..];
-                    p
-                }
-                w => panic!("wire type {w}"),
-            };
-            out.push((key >> 3, wire, payload));
-        }
-        out
+    /// The first two records of the event file below, as the writer has always framed and encoded
+    /// them (length, masked CRC, `Event`, masked CRC).
+    const PINNED: &str = "1800000000000000a37f4b220900002040fc54d9411a0d627261696e2e4576656e743a322b353110370000\
+        0000000000e7e8ca590900005040fc54d94110ac022a290a130a0c6c6561726e65722f6c6f7373150000003f0a120a0b6c6561726e65\
+        722f6670731500409a444da10241";
+
+    fn hex(bytes: &[u8]) -> String {
+        bytes.iter().map(|b| format!("{b:02x}")).collect()
     }
 
     #[test]
@@ -642,6 +633,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut w = EventWriter::create(dir.path(), 1_700_000_000.5).unwrap();
         w.write_scalars(300, 1_700_000_001.25, &[("learner/loss", 0.5), ("learner/fps", 1234.0)]).unwrap();
+        let pinned_len = std::fs::metadata(w.path()).unwrap().len() as usize;
         let mut m = Metrics::new(0.0);
         m.record(&outcome());
         let snap = m.snapshot(1.0, 2, &Counters { updates: 2, ..Counters::default() });
@@ -649,32 +641,39 @@ mod tests {
         let path = w.path().to_path_buf();
         assert!(path.file_name().unwrap().to_str().unwrap().starts_with("events.out.tfevents.1700000000."));
         let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(hex(&bytes[..pinned_len]), PINNED);
         let records = read_records(&bytes).unwrap();
         assert_eq!(records.len(), 3);
+        let events: Vec<tb::Event> = records.iter().map(|r| tb::Event::decode(*r).unwrap()).collect();
 
-        let header = fields(records[0]);
-        assert_eq!(header[0].0, 1);
-        assert_eq!(f64::from_le_bytes(header[0].2.clone().try_into().unwrap()), 1_700_000_000.5);
-        assert_eq!((header[1].0, header[1].2.as_slice()), (3, &b"brain.Event:2"[..]));
+        assert_eq!(
+            events[0],
+            tb::Event {
+                wall_time: 1_700_000_000.5,
+                step: 0,
+                what: Some(tb::What::FileVersion("brain.Event:2".into()))
+            }
+        );
+        let scalar = |tag: &str, v: f32| tb::Value { tag: tag.into(), value: Some(tb::Simple::SimpleValue(v)) };
+        assert_eq!(
+            events[1],
+            tb::Event {
+                wall_time: 1_700_000_001.25,
+                step: 300,
+                what: Some(tb::What::Summary(tb::Summary {
+                    value: vec![scalar("learner/loss", 0.5), scalar("learner/fps", 1234.0)]
+                }))
+            }
+        );
+        assert_eq!(events[1].encode_to_vec(), records[1], "re-encoding gives the same bytes");
 
-        let ev = fields(records[1]);
-        assert_eq!(f64::from_le_bytes(ev[0].2.clone().try_into().unwrap()), 1_700_000_001.25);
-        assert_eq!((ev[1].0, u64::from_le_bytes(ev[1].2.clone().try_into().unwrap())), (2, 300));
-        assert_eq!(ev[2].0, 5);
-        let values: Vec<(String, f32)> = fields(&ev[2].2)
+        let Some(tb::What::Summary(summary)) = &events[2].what else { panic!("{:?}", events[2]) };
+        let expected: Vec<tb::Value> = snap
+            .scalars()
             .into_iter()
-            .map(|(f, _, v)| {
-                assert_eq!(f, 1);
-                let v = fields(&v);
-                assert_eq!((v[0].0, v[1].0, v[1].1), (1, 2, 5));
-                (String::from_utf8(v[0].2.clone()).unwrap(), f32::from_le_bytes(v[1].2.clone().try_into().unwrap()))
-            })
+            .filter_map(|(k, v)| v.map(|v| scalar(&format!("learner/{k}"), v as f32)))
             .collect();
-        assert_eq!(values, [("learner/loss".to_string(), 0.5), ("learner/fps".to_string(), 1234.0)]);
-
-        let snap_values = fields(&fields(records[2])[2].2);
-        let defined = snap.scalars().iter().filter(|(_, v)| v.is_some()).count();
-        assert_eq!(snap_values.len(), defined);
+        assert_eq!((events[2].step, &summary.value), (2, &expected));
 
         // A flipped byte is caught by the CRCs.
         for at in [3, 14, bytes.len() - 2] {

@@ -63,6 +63,14 @@ pub enum PretrainError {
         /// The cause.
         source: image::ImageError,
     },
+    /// A plot could not be drawn.
+    #[error("drawing {path}: {reason}")]
+    Plot {
+        /// The picture's file.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
     /// The output directory holds a run that this one cannot continue.
     #[error("{0}")]
     Resume(String),

@@ -181,7 +181,7 @@ pub fn write<T: Serialize>(dir: &Path, value: &T) -> Result<PathBuf> {
     let text = to_toml(value)?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let path = dir.join(CONFIG_FILE);
-    cogmap_sim::util::write_atomic(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    cogmap_fs::write_atomic(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }
 

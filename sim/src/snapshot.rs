@@ -71,7 +71,7 @@ fn save(img: &image::RgbImage, path: &Path) -> Result<(), SnapshotError> {
     let mut bytes = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
         .map_err(|source| SnapshotError::Encode { path: path.display().to_string(), source })?;
-    crate::util::write_atomic(path, &bytes).map_err(io(path))
+    cogmap_fs::write_atomic(path, &bytes).map_err(io(path))
 }
 
 /// Writes the snapshot of `house` into `out` (every input is checked before anything is written)
@@ -145,6 +145,6 @@ pub fn write_snapshot(house: &House, opts: &SnapshotOptions, out: &Path) -> Resu
     });
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     let path = out.join("episode.json");
-    crate::util::write_atomic(&path, text.as_bytes()).map_err(io(&path))?;
+    cogmap_fs::write_atomic(&path, text.as_bytes()).map_err(io(&path))?;
     Ok(summary)
 }

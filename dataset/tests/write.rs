@@ -33,17 +33,8 @@ fn no_progress() -> impl FnMut(usize, usize) {
     |_, _| {}
 }
 
-/// Every file of a directory with its bytes, sorted by name.
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut v: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| {
-            let e = e.unwrap();
-            (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())
-        })
-        .collect();
-    v.sort();
-    v
+    cogmap_tests::dir_files(dir)
 }
 
 fn manifest_of(dir: &Path) -> Manifest {

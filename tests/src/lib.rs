@@ -17,3 +17,17 @@ pub fn cogmap_exe() -> PathBuf {
     );
     exe
 }
+
+/// Every file of a directory with its bytes, sorted by name (to compare two outputs byte for byte).
+pub fn dir_files(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
+        .map(|e| {
+            let e = e.unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()));
+            let bytes = std::fs::read(e.path()).unwrap_or_else(|err| panic!("reading {}: {err}", e.path().display()));
+            (e.file_name().to_string_lossy().into_owned(), bytes)
+        })
+        .collect();
+    v.sort();
+    v
+}

@@ -1,7 +1,9 @@
 //! The iceoryx2 shared-memory transport of the EnvService, for clients on the same host.
 //!
 //! # Services
-//! A server started with `serve_ipc(NAME, ..)` opens three iceoryx2 services:
+//! A server started with `serve_ipc(NAME, ..)` opens three iceoryx2 services, one
+//! [`cogmap_shm::ipc`] endpoint (this module adds the requests, the response layout and the
+//! sessions):
 //! - `NAME`: request-response, `[u8]` requests and `[u8]` responses, exactly one server. A request
 //!   is one op byte and a protobuf message: op 1 a `cogmap.v1.SessionRequest` (create / step /
 //!   reset / close: small control messages), op 2 a `cogmap.v1.InfoRequest`. Responses use the
@@ -16,12 +18,10 @@
 //! - `NAME/wake-clients` (event): the server notifies after every response; a waiting client
 //!   sleeps on it (every client wakes, checks its own pending response and sleeps again).
 //!
-//! Why request-response and not two publish-subscribe services: in iceoryx2 0.10 it routes each
-//! response to the client that asked, and its connection state tells either side when the other
-//! went away (`PendingResponse::is_connected`, the service's client list), which is exactly what
-//! freeing a vanished client's environments needs. It has no wake-up mechanism of its own, hence
-//! the two event services (a wake-up costs some 10-50 us here, against the milliseconds a batch of
-//! 16 environments takes to render; polling would burn a core the renderer needs).
+//! Request-response (see [`cogmap_shm::ipc`] for why) tells the server when a client went away,
+//! which freeing a vanished client's environments needs. A wake-up costs some 10-50 us against the
+//! milliseconds a batch of 16 environments takes to render, so the server sleeps between requests
+//! instead of polling (which would burn a core the renderer needs).
 //!
 //! # Sessions and cleanup
 //! Every client port is one session: on its first request the server takes a fresh owner id from
@@ -57,23 +57,16 @@
 //!   then rgb, depth (f32 LE), semantic, free_space_map, semantic_maps, target_mask, back to back.
 //! ```
 
-use std::collections::{BTreeMap, BTreeSet};
 use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use cogmap_proto::v1 as pb;
+use cogmap_shm::ipc::{self as shm, Answer, ClientEnd, ClientSlots, Every, Limits, ServerEnd, ShmError, Svc, ice};
 use cogmap_shm::{HandoffCopier, Parts};
-use iceoryx2::identifiers::UniqueClientId;
-use iceoryx2::port::client::Client;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::server::Server;
-use iceoryx2::prelude::*;
+use iceoryx2::prelude::AllocationStrategy;
 use iceoryx2::response::Response;
-use iceoryx2::service::builder::request_response::RequestResponseOpenError;
-use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use prost::Message;
 
 use crate::client::{ClientError, EnvClient, ServiceInfo};
@@ -84,10 +77,6 @@ use crate::pool::{EnvPool, HouseSource, ObsSpec, Observation, PoolError};
 use cogmap_sim::category::{Category, class_name, num_classes};
 use cogmap_sim::episode::EpisodeConfig;
 use cogmap_sim::nav::State;
-
-/// The iceoryx2 service flavour of both ends (thread-safe ports, so a client is `Send`).
-type Svc = ipc_threadsafe::Service;
-type RrFactory = RequestResponseFactory<Svc, [u8], (), [u8], ()>;
 
 /// Magic number at the start of every response ("CMIP" read as a little-endian u32).
 pub const MAGIC: u32 = u32::from_le_bytes(*b"CMIP");
@@ -112,6 +101,8 @@ const FLAG_COLLISION: u32 = 4;
 
 /// How long a blocked client or an idle server sleeps at most before it rechecks its state.
 const WAIT_SLICE: Duration = Duration::from_millis(50);
+/// How often a waiting client checks whether the server still exists.
+const LIVENESS_EVERY: Duration = Duration::from_secs(1);
 
 /// The status of an IPC response, mirroring the gRPC status codes the service uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -188,26 +179,20 @@ pub enum IpcError {
     Iceoryx(String),
 }
 
-fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> IpcError {
-    move |e| IpcError::Iceoryx(format!("{what}: {e:?}"))
-}
-
-/// The names of the three iceoryx2 services behind one EnvService name.
-struct ServiceNames {
-    rr: ServiceName,
-    wake_server: ServiceName,
-    wake_clients: ServiceName,
-}
-
-impl ServiceNames {
-    fn new(name: &str) -> Result<ServiceNames, IpcError> {
-        let make = |n: String| ServiceName::new(&n).map_err(|_| IpcError::InvalidName(name.to_string()));
-        Ok(ServiceNames {
-            rr: make(name.to_string())?,
-            wake_server: make(format!("{name}/wake-server"))?,
-            wake_clients: make(format!("{name}/wake-clients"))?,
-        })
+impl From<ShmError> for IpcError {
+    fn from(e: ShmError) -> Self {
+        match e {
+            ShmError::InvalidName(name) => IpcError::InvalidName(name),
+            ShmError::NoServer(name) => IpcError::NoServer(name),
+            ShmError::Iceoryx(m) => IpcError::Iceoryx(m),
+        }
     }
+}
+
+/// The iceoryx2 endpoint behind one EnvService name: `NAME`, `NAME/wake-server`,
+/// `NAME/wake-clients`.
+fn names(name: &str) -> Result<shm::Names, IpcError> {
+    Ok(shm::Names::new(name, name, "wake-server", "wake-clients")?)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -699,76 +684,31 @@ pub fn serve_ipc_with(
     shutdown: Arc<AtomicBool>,
     config: &IpcServerConfig,
 ) -> Result<(), IpcError> {
-    let names = ServiceNames::new(service_name)?;
-    let max_clients = config.max_clients.max(1);
-    let node = NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Svc>()
-        .map_err(ice("create the server node"))?;
-    // stale ports and services of crashed processes would block this name
-    node.try_cleanup_dead_nodes();
-    let rr: RrFactory = node
-        .service_builder(&names.rr)
-        .request_response::<[u8], [u8]>()
-        .max_servers(1)
-        .max_clients(max_clients)
-        .max_nodes(max_clients + 1)
-        .max_active_requests_per_client(1)
-        .max_loaned_requests(1)
-        .max_response_buffer_size(1)
-        .max_borrowed_responses_per_pending_response(1)
-        .enable_fire_and_forget_requests(false)
-        .enable_safe_overflow_for_requests(false)
-        .enable_safe_overflow_for_responses(false)
-        .open_or_create()
-        .map_err(ice("open the request-response service"))?;
-    let server = rr
-        .server_builder()
-        .max_loaned_responses_per_request(1)
-        .initial_max_slice_len(config.initial_response_bytes.max(RESPONSE_HEADER_LEN + 1024))
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .create()
-        .map_err(ice("create the server port (is another server serving this name?)"))?;
-    let wake_server = node
-        .service_builder(&names.wake_server)
-        .event()
-        .max_listeners(2)
-        .max_notifiers(max_clients + 1)
-        .max_nodes(max_clients + 2)
-        .open_or_create()
-        .map_err(ice("open the wake-server event service"))?;
-    let listener = wake_server.listener_builder().create().map_err(ice("create the server's listener"))?;
-    let wake_clients = node
-        .service_builder(&names.wake_clients)
-        .event()
-        .max_listeners(max_clients + 1)
-        .max_notifiers(2)
-        .max_nodes(max_clients + 2)
-        .open_or_create()
-        .map_err(ice("open the wake-clients event service"))?;
-    let notifier = wake_clients.notifier_builder().create().map_err(ice("create the server's notifier"))?;
+    let names = names(service_name)?;
+    let limits = Limits { max_clients: config.max_clients, requests_per_client: 1 };
+    let initial = config.initial_response_bytes.max(RESPONSE_HEADER_LEN + 1024);
+    let ports = ServerEnd::<[u8]>::open(&names, limits, |port| {
+        port.initial_max_slice_len(initial).allocation_strategy(AllocationStrategy::PowerOfTwo)
+    })?;
     tracing::info!(service = service_name, "iceoryx2 env service ready");
 
     let mut state = ServerState {
         pool,
-        owners: BTreeMap::new(),
+        owners: ClientSlots::default(),
         config: config.clone(),
         service_name: service_name.to_string(),
         copier: HandoffCopier::new(),
     };
     let mut next_housekeeping = Instant::now() + config.housekeeping;
     while !shutdown.load(Ordering::Acquire) {
-        let served = state.serve_pending(&server, &notifier);
+        let served = state.serve_pending(&ports);
         if Instant::now() >= next_housekeeping {
-            state.housekeeping(&node, &rr);
+            state.housekeeping(&ports);
             next_housekeeping = Instant::now() + config.housekeeping;
         }
         if served == 0 {
             let wait = config.housekeeping.clamp(Duration::from_millis(1), WAIT_SLICE);
-            if let Err(e) = listener.timed_wait(|_| {}, wait) {
-                tracing::warn!("iceoryx2 listener wait failed: {e:?}");
-                std::thread::sleep(wait);
-            }
+            ports.wait(Duration::ZERO, || ports.server.has_requests().unwrap_or(false), wait);
         }
     }
     // the environments of IPC sessions are unreachable without the server
@@ -782,7 +722,7 @@ pub fn serve_ipc_with(
 struct ServerState {
     pool: Arc<EnvPool>,
     /// The pool owner of each client port seen.
-    owners: BTreeMap<UniqueClientId, u64>,
+    owners: ClientSlots<u64>,
     config: IpcServerConfig,
     service_name: String,
     /// Writes the responses (observation batches are megabytes into memory the client read last).
@@ -791,10 +731,10 @@ struct ServerState {
 
 impl ServerState {
     /// Answers every request waiting now; returns how many.
-    fn serve_pending(&mut self, server: &Server<Svc, [u8], (), [u8], ()>, notifier: &Notifier<Svc>) -> usize {
+    fn serve_pending(&mut self, ports: &ServerEnd<[u8]>) -> usize {
         let mut served = 0;
         loop {
-            let active = match server.receive() {
+            let active = match ports.server.receive() {
                 Ok(Some(active)) => active,
                 Ok(None) => break,
                 Err(e) => {
@@ -804,7 +744,7 @@ impl ServerState {
             };
             served += 1;
             let pool = &self.pool;
-            let owner = *self.owners.entry(active.origin()).or_insert_with(|| pool.new_owner());
+            let owner = *self.owners.get_or_insert_with(active.origin(), || pool.new_owner());
             // a bug in the simulator must not take the server down with it
             let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 handle(&self.pool, &self.service_name, owner, active.payload())
@@ -832,29 +772,17 @@ impl ServerState {
                 self.pool.close(&created);
             }
             drop(active);
-            if let Err(e) = notifier.notify() {
-                tracing::warn!("iceoryx2 notify failed: {e:?}");
-            }
+            ports.wake_clients();
         }
         served
     }
 
     /// Frees the environments of clients that went away and of expired leases.
-    fn housekeeping(&mut self, node: &Node<Svc>, rr: &RrFactory) {
-        node.try_cleanup_dead_nodes();
-        let mut live = BTreeSet::new();
-        rr.dynamic_config().list_clients(|c| {
-            live.insert(c.client_id);
-            CallbackProgression::Continue
-        });
+    fn housekeeping(&mut self, ports: &ServerEnd<[u8]>) {
         let pool = &self.pool;
-        self.owners.retain(|client, owner| {
-            if live.contains(client) {
-                return true;
-            }
-            let closed = pool.close_owner(*owner);
+        self.owners.release_gone(ports, |owner| {
+            let closed = pool.close_owner(owner);
             tracing::info!(owner, closed, "iceoryx2 client went away; its environments are closed");
-            false
         });
         for owner in self.owners.values() {
             let closed = pool.close_idle(*owner, self.config.lease);
@@ -978,12 +906,7 @@ impl Default for IpcClientOptions {
 pub struct IpcEnvClient {
     name: String,
     options: IpcClientOptions,
-    client: Client<Svc, [u8], (), [u8], ()>,
-    notifier: Notifier<Svc>,
-    listener: Listener<Svc>,
-    rr: RrFactory,
-    // the ports above hold the node's resources; dropped last
-    node: Node<Svc>,
+    end: ClientEnd<[u8]>,
     buf: Vec<u8>,
 }
 
@@ -1001,53 +924,8 @@ impl IpcEnvClient {
 
     /// `connect` with explicit options.
     pub fn connect_with(service_name: &str, options: IpcClientOptions) -> Result<IpcEnvClient, IpcError> {
-        let names = ServiceNames::new(service_name)?;
-        let no_server = || IpcError::NoServer(service_name.to_string());
-        let node = NodeBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Svc>()
-            .map_err(ice("create the client node"))?;
-        node.try_cleanup_dead_nodes();
-        let rr: RrFactory =
-            node.service_builder(&names.rr).request_response::<[u8], [u8]>().open().map_err(|e| match e {
-                RequestResponseOpenError::DoesNotExist => no_server(),
-                other => IpcError::Iceoryx(format!("open the request-response service: {other:?}")),
-            })?;
-        if rr.dynamic_config().number_of_servers() == 0 {
-            return Err(no_server());
-        }
-        let client = rr
-            .client_builder()
-            .initial_max_slice_len(4096)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(ice("create the client port (too many clients?)"))?;
-        let listener = node
-            .service_builder(&names.wake_clients)
-            .event()
-            .open()
-            .map_err(|_| no_server())?
-            .listener_builder()
-            .create()
-            .map_err(ice("create the client's listener (too many clients?)"))?;
-        let notifier = node
-            .service_builder(&names.wake_server)
-            .event()
-            .open()
-            .map_err(|_| no_server())?
-            .notifier_builder()
-            .create()
-            .map_err(ice("create the client's notifier (too many clients?)"))?;
-        Ok(IpcEnvClient {
-            name: service_name.to_string(),
-            options,
-            client,
-            notifier,
-            listener,
-            rr,
-            node,
-            buf: Vec::new(),
-        })
+        let end = ClientEnd::connect(&names(service_name)?, 1, 4096)?;
+        Ok(IpcEnvClient { name: service_name.to_string(), options, end, buf: Vec::new() })
     }
 
     /// The service name this client is connected to.
@@ -1172,42 +1050,29 @@ impl IpcEnvClient {
         self.buf.clear();
         self.buf.push(op);
         body(&mut self.buf).map_err(|e| IpcError::Protocol(format!("encode request: {e}")))?;
-        let sample = self.client.loan_slice_uninit(self.buf.len()).map_err(ice("loan request memory"))?;
+        let sample = self.end.client.loan_slice_uninit(self.buf.len()).map_err(ice("loan request memory"))?;
         let pending = sample.write_from_slice(&self.buf).send().map_err(ice("send the request"))?;
-        if pending.number_of_server_connections() == 0 {
+        if !self.end.sent(&pending) {
             return Err(IpcError::ServerGone(self.name.clone()));
         }
-        if let Err(e) = self.notifier.notify() {
-            tracing::debug!("iceoryx2 notify failed: {e:?}");
-        }
         let start = Instant::now();
-        let mut next_liveness_check = start + Duration::from_secs(1);
+        let mut liveness = Every::new(LIVENESS_EVERY);
         loop {
-            if let Some(response) = pending.receive().map_err(ice("receive the response"))? {
-                return Ok(response);
-            }
-            if !pending.is_connected() {
-                // the server answered and dropped the request in between, or went away
-                return match pending.receive().map_err(ice("receive the response"))? {
-                    Some(response) => Ok(response),
-                    None => Err(IpcError::ServerGone(self.name.clone())),
-                };
+            match ClientEnd::poll(&pending)? {
+                Answer::Ready(response) => return Ok(response),
+                Answer::Gone => return Err(IpcError::ServerGone(self.name.clone())),
+                Answer::Waiting => {}
             }
             let now = Instant::now();
             let elapsed = now - start;
             if elapsed >= self.options.timeout {
                 return Err(IpcError::Timeout(self.options.timeout));
             }
-            if now >= next_liveness_check {
-                // a killed server leaves its port behind until someone cleans the dead node
-                self.node.try_cleanup_dead_nodes();
-                if self.rr.dynamic_config().number_of_servers() == 0 {
-                    return Err(IpcError::ServerGone(self.name.clone()));
-                }
-                next_liveness_check = now + Duration::from_secs(1);
+            if liveness.due(now) && self.end.server_gone() {
+                return Err(IpcError::ServerGone(self.name.clone()));
             }
             let wait = (self.options.timeout - elapsed).min(WAIT_SLICE);
-            self.listener.timed_wait(|_| {}, wait).map_err(ice("wait for the response"))?;
+            self.end.wait(Duration::ZERO, || false, wait)?;
         }
     }
 }

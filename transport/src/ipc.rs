@@ -1,7 +1,8 @@
 //! The iceoryx2 shared-memory transport (same host).
 //!
 //! # Services
-//! A learner serving `NAME` opens:
+//! A learner serving `NAME` opens (the chunk endpoint is a [`cogmap_shm::ipc`] endpoint; this
+//! module adds the chunk layout, the acknowledgements and the weights):
 //! - `NAME/chunks`: request-response, `[u8]` requests, `u64` responses, one server (the learner),
 //!   one client per actor. A request is one chunk: the 48-byte header below and the payload, which
 //!   the actor writes straight into the loaned shared memory. The learner copies the payload out
@@ -16,8 +17,10 @@
 //!   request, the learner after acknowledgements, so either side sleeps instead of polling (after a
 //!   short spin: a wake-up costs 10-50 us on this kind of VM).
 //! - `NAME/weights`: publish-subscribe of `[u8]` with safe overflow and a history of 1: only the
-//!   newest weights matter, and an actor that connects late gets the current ones at once. A sample
-//!   is a 16-byte header (magic "CMWT", reserved u32, version u64) and the weights.
+//!   newest weights matter (safe overflow silently replaces the sample a slow actor has not taken,
+//!   which is right here and would lose chunks there), and an actor that connects late gets the
+//!   current ones at once. A sample is a 16-byte header (magic "CMWT", reserved u32, version u64)
+//!   and the weights.
 //!
 //! Why request-response for chunks: it gives acknowledgements, a per-actor window and the
 //! connection state (a learner that went away shows as a server count of 0 after dead-node
@@ -40,19 +43,13 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use iceoryx2::pending_response::PendingResponse;
-use iceoryx2::port::client::Client;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
+use cogmap_shm::ipc::{self as shm, Answer, ClientEnd, Every, Limits, Pending, ServerEnd, Svc, ice};
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
-use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use iceoryx2::service::port_factory::request_response::PortFactory as RrFactory;
 
 use crate::pool::BufferPool;
 use crate::queue::PushError;
@@ -61,11 +58,6 @@ use crate::{
     Reconnect, TransportError, WeightPublisher, WeightSource, Weights,
 };
 use cogmap_shm::HandoffCopier;
-
-/// The iceoryx2 flavour of every port here (thread-safe, so ports are `Send`).
-type Svc = ipc_threadsafe::Service;
-type ChunkRr = RrFactory<Svc, [u8], (), u64, ()>;
-type Pending = PendingResponse<Svc, [u8], (), u64, ()>;
 
 /// Magic number of a chunk request ("CMCK" read as a little-endian u32).
 pub const CHUNK_MAGIC: u32 = u32::from_le_bytes(*b"CMCK");
@@ -90,56 +82,20 @@ const WAIT_SLICE: Duration = Duration::from_millis(20);
 /// How often a waiting actor checks whether the learner still exists.
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 
-fn ice<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> TransportError {
-    move |e| TransportError::Iceoryx(format!("{what}: {e:?}"))
-}
-
+/// The services behind one learner name: the chunk endpoint (the learner wakes on
+/// `wake-learner`, the actors on `wake-actors`) and the weights.
 struct Names {
-    chunks: ServiceName,
-    wake_learner: ServiceName,
-    wake_actors: ServiceName,
+    chunks: shm::Names,
     weights: ServiceName,
 }
 
 impl Names {
     fn new(name: &str) -> Result<Names, TransportError> {
-        let make = |n: String| ServiceName::new(&n).map_err(|_| TransportError::InvalidName(name.to_string()));
         Ok(Names {
-            chunks: make(format!("{name}/chunks"))?,
-            wake_learner: make(format!("{name}/chunks/wake-learner"))?,
-            wake_actors: make(format!("{name}/chunks/wake-actors"))?,
-            weights: make(format!("{name}/weights"))?,
+            chunks: shm::Names::new(name, &format!("{name}/chunks"), "wake-learner", "wake-actors")?,
+            weights: shm::service_name(name, &format!("{name}/weights"))?,
         })
     }
-}
-
-fn new_node() -> Result<Node<Svc>, TransportError> {
-    let node = NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Svc>()
-        .map_err(ice("create a node"))?;
-    node.try_cleanup_dead_nodes();
-    Ok(node)
-}
-
-/// Spins (yielding the core between checks) for up to `spin` until `ready`; whether it became
-/// ready.
-fn spin_until(spin: Duration, mut ready: impl FnMut() -> bool) -> bool {
-    if ready() {
-        return true;
-    }
-    let start = Instant::now();
-    while start.elapsed() < spin {
-        for _ in 0..64 {
-            std::hint::spin_loop();
-        }
-        // with more busy threads than cores, a spinner must not keep the core the peer needs
-        std::thread::yield_now();
-        if ready() {
-            return true;
-        }
-    }
-    false
 }
 
 /// Writes the chunk header into the first `CHUNK_HEADER_LEN` bytes of `out`.
@@ -303,60 +259,9 @@ impl Drop for IpcChunkServer {
     }
 }
 
-struct ServerPorts {
-    server: Server<Svc, [u8], (), u64, ()>,
-    listener: Listener<Svc>,
-    notifier: Notifier<Svc>,
-    rr: ChunkRr,
-    node: Node<Svc>,
-}
-
-fn open_server(names: &Names, config: &IpcServerConfig) -> Result<ServerPorts, TransportError> {
-    let actors = config.max_actors.max(1);
-    let node = new_node()?;
-    let rr: ChunkRr = node
-        .service_builder(&names.chunks)
-        .request_response::<[u8], u64>()
-        .max_servers(1)
-        .max_clients(actors)
-        .max_nodes(actors + 2)
-        .max_active_requests_per_client(config.window.max(1))
-        .max_loaned_requests(1)
-        .max_response_buffer_size(1)
-        .max_borrowed_responses_per_pending_response(1)
-        .enable_fire_and_forget_requests(false)
-        .enable_safe_overflow_for_requests(false)
-        .enable_safe_overflow_for_responses(false)
-        .open_or_create()
-        .map_err(ice("open the chunk service"))?;
-    let server = rr
-        .server_builder()
-        .max_loaned_responses_per_request(1)
-        .create()
-        .map_err(ice("create the chunk server port (does another learner serve this name?)"))?;
-    let listener = node
-        .service_builder(&names.wake_learner)
-        .event()
-        .max_listeners(2)
-        .max_notifiers(actors + 2)
-        .max_nodes(actors + 2)
-        .open_or_create()
-        .map_err(ice("open the wake-learner event"))?
-        .listener_builder()
-        .create()
-        .map_err(ice("create the learner's listener"))?;
-    let notifier = node
-        .service_builder(&names.wake_actors)
-        .event()
-        .max_listeners(actors + 2)
-        .max_notifiers(2)
-        .max_nodes(actors + 2)
-        .open_or_create()
-        .map_err(ice("open the wake-actors event"))?
-        .notifier_builder()
-        .create()
-        .map_err(ice("create the learner's notifier"))?;
-    Ok(ServerPorts { server, listener, notifier, rr, node })
+fn open_server(names: &Names, config: &IpcServerConfig) -> Result<ServerEnd<u64>, TransportError> {
+    let limits = Limits { max_clients: config.max_actors, requests_per_client: config.window };
+    Ok(ServerEnd::open(&names.chunks, limits, |port| port)?)
 }
 
 fn serve(
@@ -383,8 +288,7 @@ fn serve(
     let mut next_housekeeping = Instant::now();
     let mut housekeeping = |now: Instant| {
         if now >= next_housekeeping {
-            ports.node.try_cleanup_dead_nodes();
-            queue.set_ipc_actors(ports.rr.dynamic_config().number_of_clients());
+            queue.set_ipc_actors(ports.client_count());
             next_housekeeping = now + config.housekeeping;
         }
     };
@@ -393,13 +297,7 @@ fn serve(
         let active = match ports.server.receive() {
             Ok(Some(a)) => a,
             Ok(None) => {
-                let has = || ports.server.has_requests().unwrap_or(false);
-                if !spin_until(config.spin, has)
-                    && let Err(e) = ports.listener.timed_wait(|_| {}, WAIT_SLICE)
-                {
-                    tracing::warn!("iceoryx2 listener wait failed: {e:?}");
-                    std::thread::sleep(WAIT_SLICE);
-                }
+                ports.wait(config.spin, || ports.server.has_requests().unwrap_or(false), WAIT_SLICE);
                 continue;
             }
             Err(e) => {
@@ -435,9 +333,7 @@ fn serve(
             tracing::debug!("acknowledgement not delivered (the actor went away?): {e:?}");
         }
         drop(active);
-        if let Err(e) = ports.notifier.notify() {
-            tracing::debug!("iceoryx2 notify failed: {e:?}");
-        }
+        ports.wake_clients();
     }
     queue.set_ipc_actors(0);
     tracing::info!(service = name, streamed = copier.streamed_share(), "iceoryx2 chunk intake stopped");
@@ -482,14 +378,9 @@ impl Default for IpcSinkConfig {
 }
 
 struct SinkConn {
-    pending: VecDeque<(u64, Instant, Pending)>,
-    client: Client<Svc, [u8], (), u64, ()>,
-    notifier: Notifier<Svc>,
-    listener: Listener<Svc>,
-    rr: ChunkRr,
-    window: usize,
-    next_liveness: Instant,
-    node: Node<Svc>,
+    pending: VecDeque<(u64, Instant, Pending<u64>)>,
+    end: ClientEnd<u64>,
+    liveness: Every,
 }
 
 /// An actor's [`ChunkSink`] over iceoryx2. Connects lazily and reconnects with backoff after the
@@ -552,50 +443,9 @@ impl IpcChunkSink {
     }
 
     fn open(&self) -> Result<SinkConn, TransportError> {
-        let no_peer = || TransportError::NoPeer(format!("ipc:{}", self.name));
-        let node = new_node()?;
-        let rr: ChunkRr =
-            node.service_builder(&self.names.chunks).request_response::<[u8], u64>().open().map_err(|e| match e {
-                RequestResponseOpenError::DoesNotExist => no_peer(),
-                other => TransportError::Iceoryx(format!("open the chunk service: {other:?}")),
-            })?;
-        if rr.dynamic_config().number_of_servers() == 0 {
-            return Err(no_peer());
-        }
-        let window = self.config.window.clamp(1, rr.static_config().max_active_requests_per_client().max(1));
-        let client = rr
-            .client_builder()
-            .max_active_requests(window)
-            .initial_max_slice_len(CHUNK_HEADER_LEN + self.config.initial_chunk_bytes.max(1))
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(ice("create the chunk client port (too many actors?)"))?;
-        let listener = node
-            .service_builder(&self.names.wake_actors)
-            .event()
-            .open()
-            .map_err(|_| no_peer())?
-            .listener_builder()
-            .create()
-            .map_err(ice("create the actor's listener (too many actors?)"))?;
-        let notifier = node
-            .service_builder(&self.names.wake_learner)
-            .event()
-            .open()
-            .map_err(|_| no_peer())?
-            .notifier_builder()
-            .create()
-            .map_err(ice("create the actor's notifier (too many actors?)"))?;
-        Ok(SinkConn {
-            pending: VecDeque::new(),
-            client,
-            notifier,
-            listener,
-            rr,
-            window,
-            next_liveness: Instant::now() + LIVENESS_EVERY,
-            node,
-        })
+        let initial = CHUNK_HEADER_LEN + self.config.initial_chunk_bytes.max(1);
+        let end = ClientEnd::connect(&self.names.chunks, self.config.window, initial)?;
+        Ok(SinkConn { pending: VecDeque::new(), end, liveness: Every::new(LIVENESS_EVERY) })
     }
 
     fn ensure_connected(&mut self) -> Result<(), TransportError> {
@@ -623,50 +473,36 @@ impl IpcChunkSink {
         loop {
             let Some((seq, sent, pending)) = conn.pending.front() else { return Ok(()) };
             let (seq, sent) = (*seq, *sent);
-            let response = match pending.receive() {
-                Ok(r) => r,
-                Err(e) => {
-                    tracing::warn!("iceoryx2 receive of an acknowledgement failed: {e:?}");
-                    return Err(self.disconnect(0));
-                }
-            };
-            if let Some(response) = response {
-                let code = *response.payload();
-                drop(response);
-                conn.pending.pop_front();
-                if let Some(l) = self.latencies.as_mut() {
-                    l.push(sent.elapsed());
-                }
-                waited_for_one = true;
-                if code != ACK_ACCEPTED {
-                    return Err(TransportError::Refused { seq, reason: ack_reason(code).to_string() });
-                }
-                continue;
-            }
-            if !pending.is_connected() {
-                // answered and dropped in between, or the learner dropped the request unanswered
-                if pending.has_response() {
+            match ClientEnd::poll(pending) {
+                Ok(Answer::Ready(response)) => {
+                    let code = *response.payload();
+                    drop(response);
+                    conn.pending.pop_front();
+                    if let Some(l) = self.latencies.as_mut() {
+                        l.push(sent.elapsed());
+                    }
+                    waited_for_one = true;
+                    if code != ACK_ACCEPTED {
+                        return Err(TransportError::Refused { seq, reason: ack_reason(code).to_string() });
+                    }
                     continue;
                 }
-                return Err(self.disconnect(0));
+                Ok(Answer::Waiting) => {}
+                Ok(Answer::Gone) => return Err(self.disconnect(0)),
+                Err(e) => {
+                    tracing::warn!("iceoryx2 receive of an acknowledgement failed: {e}");
+                    return Err(self.disconnect(0));
+                }
             }
             if waited_for_one {
                 return Ok(());
             }
-            let now = Instant::now();
-            if now >= conn.next_liveness {
-                // a killed learner leaves its port behind until someone cleans up its dead node
-                conn.node.try_cleanup_dead_nodes();
-                if conn.rr.dynamic_config().number_of_servers() == 0 {
-                    return Err(self.disconnect(0));
-                }
-                conn.next_liveness = now + LIVENESS_EVERY;
+            if conn.liveness.due(Instant::now()) && conn.end.server_gone() {
+                return Err(self.disconnect(0));
             }
             let ready = || pending.has_response() || !pending.is_connected();
-            if !spin_until(spin, ready)
-                && let Err(e) = conn.listener.timed_wait(|_| {}, WAIT_SLICE)
-            {
-                tracing::debug!("iceoryx2 listener wait failed: {e:?}");
+            if let Err(e) = conn.end.wait(spin, ready, WAIT_SLICE) {
+                tracing::debug!("iceoryx2 listener wait failed: {e}");
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
@@ -686,7 +522,7 @@ impl ChunkSink for IpcChunkSink {
         }
         self.ensure_connected()?;
         self.reap(false)?;
-        while self.conn.as_ref().is_some_and(|c| c.pending.len() >= c.window) {
+        while self.conn.as_ref().is_some_and(|c| c.pending.len() >= c.end.window()) {
             self.reap(true)?;
         }
         let seq = self.next_seq;
@@ -699,7 +535,7 @@ impl ChunkSink for IpcChunkSink {
         };
         let Some(conn) = self.conn.as_mut() else { return Err(self.disconnect(1)) };
         let mut request =
-            conn.client.loan_slice_uninit(CHUNK_HEADER_LEN + payload.len()).map_err(ice("loan chunk memory"))?;
+            conn.end.client.loan_slice_uninit(CHUNK_HEADER_LEN + payload.len()).map_err(ice("loan chunk memory"))?;
         let buf = request.payload_mut();
         write_header(buf, &header);
         self.copier.copy(&mut buf[CHUNK_HEADER_LEN..], payload);
@@ -712,13 +548,10 @@ impl ChunkSink for IpcChunkSink {
                 return Err(self.disconnect(1));
             }
         };
-        if pending.number_of_server_connections() == 0 {
+        if !conn.end.sent(&pending) {
             return Err(self.disconnect(1));
         }
         conn.pending.push_back((seq, Instant::now(), pending));
-        if let Err(e) = conn.notifier.notify() {
-            tracing::debug!("iceoryx2 notify failed: {e:?}");
-        }
         self.next_seq += 1;
         Ok(seq)
     }
@@ -761,7 +594,8 @@ fn open_weights(
     name: &ServiceName,
     max_actors: usize,
 ) -> Result<PubSubFactory<Svc, [u8], ()>, TransportError> {
-    node.service_builder(name)
+    Ok(node
+        .service_builder(name)
         .publish_subscribe::<[u8]>()
         .enable_safe_overflow(true)
         .history_size(1)
@@ -771,7 +605,7 @@ fn open_weights(
         .max_subscribers(max_actors.max(1))
         .max_nodes(max_actors.max(1) + 3)
         .open_or_create()
-        .map_err(ice("open the weights service"))
+        .map_err(ice("open the weights service"))?)
 }
 
 /// The learner's [`WeightPublisher`] over iceoryx2. A background thread connects subscribers that
@@ -797,7 +631,7 @@ impl IpcWeightPublisher {
     /// Publishes on `NAME/weights`, starting after version `version` (0 for a fresh learner).
     pub fn create(name: &str, version: u64, config: IpcWeightConfig) -> Result<IpcWeightPublisher, TransportError> {
         let names = Names::new(name)?;
-        let node = new_node()?;
+        let node = shm::node()?;
         let factory = open_weights(&node, &names.weights, config.max_actors)?;
         let publisher = factory
             .publisher_builder()
@@ -932,7 +766,7 @@ impl IpcWeightSource {
 
     fn try_open(&mut self) {
         let attempt = || -> Result<WeightConn, TransportError> {
-            let node = new_node()?;
+            let node = shm::node()?;
             let factory =
                 node.service_builder(&self.names.weights).publish_subscribe::<[u8]>().open().map_err(|e| match e {
                     PublishSubscribeOpenError::DoesNotExist => TransportError::NoPeer(format!("ipc:{}", self.name)),

@@ -126,6 +126,17 @@ pub enum TransportError {
     Grpc(String),
 }
 
+impl From<cogmap_shm::ShmError> for TransportError {
+    fn from(e: cogmap_shm::ShmError) -> Self {
+        use cogmap_shm::ShmError;
+        match e {
+            ShmError::InvalidName(name) => TransportError::InvalidName(name),
+            ShmError::NoServer(name) => TransportError::NoPeer(format!("ipc:{name}")),
+            ShmError::Iceoryx(m) => TransportError::Iceoryx(m),
+        }
+    }
+}
+
 /// The actor's end of the chunk channel.
 pub trait ChunkSink {
     /// Sends one chunk produced with weights `weight_version` and returns its sequence number.

@@ -247,7 +247,7 @@ fn load_or_new(args: &LearnerArgs, preset: &Preset, ckdir: &CheckpointDir) -> Re
 
 /// The chunks of one intake round: decoded and applied; bytes that do not decode are refused and
 /// counted as invalid by the learner, like chunks that fail validation.
-fn apply_received(learner: &mut Learner, batch: &[cogmap_transport::Chunk]) -> Result<ApplyOutcome> {
+fn apply_received(learner: &mut Learner, batch: &[cogmap_transport::Envelope]) -> Result<ApplyOutcome> {
     let encoded = batch.iter().map(|c| {
         let h = cogmap_rollout::ChunkHeader {
             actor_id: c.header.actor_id,
@@ -601,8 +601,8 @@ mod tests {
     #[test]
     fn undecodable_bytes_from_the_transport_are_refused_as_invalid() {
         let mut learner = Learner::new(Preset::by_name("tiny").unwrap().learner).unwrap();
-        let chunk = |seq, payload: Vec<u8>| cogmap_transport::Chunk {
-            header: cogmap_transport::ChunkHeader {
+        let chunk = |seq, payload: Vec<u8>| cogmap_transport::Envelope {
+            header: cogmap_transport::EnvelopeHeader {
                 actor_id: 4,
                 incarnation: 1,
                 seq,

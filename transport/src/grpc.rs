@@ -29,8 +29,8 @@ use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::{
-    Bytes, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES, Reconnect, TransportError,
-    WeightPublisher, WeightSource, Weights,
+    Bytes, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES, Envelope, EnvelopeHeader, Reconnect,
+    TransportError, WeightPublisher, WeightSource, Weights,
 };
 
 /// Room for the fields around a payload in a message limit.
@@ -125,7 +125,7 @@ impl Drop for ActorGuard {
 }
 
 /// Checks one chunk message against the stream's actor and the limits.
-fn validate(msg: pb::ChunkMessage, max_chunk_bytes: usize, actor: &mut Option<(u64, u64)>) -> Result<Chunk, Status> {
+fn validate(msg: pb::ChunkMessage, max_chunk_bytes: usize, actor: &mut Option<(u64, u64)>) -> Result<Envelope, Status> {
     if msg.payload.len() > max_chunk_bytes {
         return Err(Status::out_of_range(format!(
             "chunk {} has {} bytes, more than the learner's limit of {max_chunk_bytes}",
@@ -152,8 +152,8 @@ fn validate(msg: pb::ChunkMessage, max_chunk_bytes: usize, actor: &mut Option<(u
         }
         Some(_) => {}
     }
-    Ok(Chunk {
-        header: ChunkHeader {
+    Ok(Envelope {
+        header: EnvelopeHeader {
             actor_id: msg.actor_id,
             incarnation: msg.incarnation,
             seq: msg.seq,

@@ -27,7 +27,7 @@
 //! cleanup) in one service; publish-subscribe without overflow would block the publisher on a full
 //! subscriber buffer but acknowledges nothing.
 //!
-//! # Chunk header (all little-endian)
+//! # Envelope header of a chunk request (all little-endian)
 //! ```text
 //!   0 u32 magic 0x4B434D43 ("CMCK")   4 u16 layout version (1)   6 u16 reserved (0)
 //!   8 u64 actor id                   16 u64 incarnation
@@ -54,7 +54,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use crate::pool::BufferPool;
 use crate::queue::PushError;
 use crate::{
-    Bytes, CHUNK_HEADER_LEN, Chunk, ChunkHeader, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES,
+    Bytes, ChunkQueue, ChunkSink, ChunkSource, DEFAULT_MAX_CHUNK_BYTES, ENVELOPE_HEADER_LEN, Envelope, EnvelopeHeader,
     Reconnect, TransportError, WeightPublisher, WeightSource, Weights,
 };
 use cogmap_shm::HandoffCopier;
@@ -98,22 +98,25 @@ impl Names {
     }
 }
 
-/// Writes the chunk header into the first `CHUNK_HEADER_LEN` bytes of `out`.
-fn write_header(out: &mut [MaybeUninit<u8>], h: &ChunkHeader) {
-    let mut b = [0u8; CHUNK_HEADER_LEN];
+/// Writes the envelope header into the first `ENVELOPE_HEADER_LEN` bytes of `out`.
+fn write_header(out: &mut [MaybeUninit<u8>], h: &EnvelopeHeader) {
+    let mut b = [0u8; ENVELOPE_HEADER_LEN];
     b[0..4].copy_from_slice(&CHUNK_MAGIC.to_le_bytes());
     b[4..6].copy_from_slice(&LAYOUT_VERSION.to_le_bytes());
     for (k, v) in [h.actor_id, h.incarnation, h.seq, h.weight_version, h.byte_len].into_iter().enumerate() {
         b[8 + 8 * k..16 + 8 * k].copy_from_slice(&v.to_le_bytes());
     }
-    out[..CHUNK_HEADER_LEN].write_copy_of_slice(&b);
+    out[..ENVELOPE_HEADER_LEN].write_copy_of_slice(&b);
 }
 
 /// Parses a chunk request: its header and payload, or the refusal code and why.
-pub fn parse_chunk(request: &[u8], max_chunk_bytes: usize) -> Result<(ChunkHeader, &[u8]), (u64, String)> {
+pub fn parse_envelope(request: &[u8], max_chunk_bytes: usize) -> Result<(EnvelopeHeader, &[u8]), (u64, String)> {
     let malformed = |m: String| (ACK_MALFORMED, m);
-    if request.len() < CHUNK_HEADER_LEN {
-        return Err(malformed(format!("{} bytes cannot hold a {CHUNK_HEADER_LEN}-byte chunk header", request.len())));
+    if request.len() < ENVELOPE_HEADER_LEN {
+        return Err(malformed(format!(
+            "{} bytes cannot hold a {ENVELOPE_HEADER_LEN}-byte chunk header",
+            request.len()
+        )));
     }
     let u64_at = |off: usize| {
         let mut a = [0u8; 8];
@@ -128,14 +131,14 @@ pub fn parse_chunk(request: &[u8], max_chunk_bytes: usize) -> Result<(ChunkHeade
     if version != LAYOUT_VERSION {
         return Err(malformed(format!("layout version {version}, expected {LAYOUT_VERSION}")));
     }
-    let header = ChunkHeader {
+    let header = EnvelopeHeader {
         actor_id: u64_at(8),
         incarnation: u64_at(16),
         seq: u64_at(24),
         weight_version: u64_at(32),
         byte_len: u64_at(40),
     };
-    let payload = &request[CHUNK_HEADER_LEN..];
+    let payload = &request[ENVELOPE_HEADER_LEN..];
     if header.byte_len != payload.len() as u64 {
         return Err(malformed(format!("header says {} payload bytes, {} follow", header.byte_len, payload.len())));
     }
@@ -306,9 +309,9 @@ fn serve(
                 continue;
             }
         };
-        let code = match parse_chunk(active.payload(), config.max_chunk_bytes) {
+        let code = match parse_envelope(active.payload(), config.max_chunk_bytes) {
             Ok((header, body)) => {
-                let mut chunk = Chunk { header, payload: pool.copy_from_slice(body, &mut copier) };
+                let mut chunk = Envelope { header, payload: pool.copy_from_slice(body, &mut copier) };
                 loop {
                     match queue.push_timeout(chunk, WAIT_SLICE) {
                         Ok(()) => break ACK_ACCEPTED,
@@ -443,7 +446,7 @@ impl IpcChunkSink {
     }
 
     fn open(&self) -> Result<SinkConn, TransportError> {
-        let initial = CHUNK_HEADER_LEN + self.config.initial_chunk_bytes.max(1);
+        let initial = ENVELOPE_HEADER_LEN + self.config.initial_chunk_bytes.max(1);
         let end = ClientEnd::connect(&self.names.chunks, self.config.window, initial)?;
         Ok(SinkConn { pending: VecDeque::new(), end, liveness: Every::new(LIVENESS_EVERY) })
     }
@@ -526,7 +529,7 @@ impl ChunkSink for IpcChunkSink {
             self.reap(true)?;
         }
         let seq = self.next_seq;
-        let header = ChunkHeader {
+        let header = EnvelopeHeader {
             actor_id: self.config.actor_id,
             incarnation: self.config.incarnation,
             seq,
@@ -535,10 +538,10 @@ impl ChunkSink for IpcChunkSink {
         };
         let Some(conn) = self.conn.as_mut() else { return Err(self.disconnect(1)) };
         let mut request =
-            conn.end.client.loan_slice_uninit(CHUNK_HEADER_LEN + payload.len()).map_err(ice("loan chunk memory"))?;
+            conn.end.client.loan_slice_uninit(ENVELOPE_HEADER_LEN + payload.len()).map_err(ice("loan chunk memory"))?;
         let buf = request.payload_mut();
         write_header(buf, &header);
-        self.copier.copy(&mut buf[CHUNK_HEADER_LEN..], payload);
+        self.copier.copy(&mut buf[ENVELOPE_HEADER_LEN..], payload);
         // SAFETY: the header and the payload above initialise every byte of the slice.
         let request = unsafe { request.assume_init() };
         let pending = match request.send() {
@@ -831,32 +834,32 @@ impl WeightSource for IpcWeightSource {
 mod tests {
     use super::*;
 
-    fn encode(h: &ChunkHeader, payload: &[u8]) -> Vec<u8> {
-        let mut buf = vec![MaybeUninit::new(0u8); CHUNK_HEADER_LEN + payload.len()];
+    fn encode(h: &EnvelopeHeader, payload: &[u8]) -> Vec<u8> {
+        let mut buf = vec![MaybeUninit::new(0u8); ENVELOPE_HEADER_LEN + payload.len()];
         write_header(&mut buf, h);
-        buf[CHUNK_HEADER_LEN..].write_copy_of_slice(payload);
+        buf[ENVELOPE_HEADER_LEN..].write_copy_of_slice(payload);
         // SAFETY: every element was initialised by `vec!` above.
         buf.into_iter().map(|b| unsafe { b.assume_init() }).collect()
     }
 
     #[test]
     fn chunk_header_round_trips_and_refuses_bad_input() {
-        let h = ChunkHeader { actor_id: 7, incarnation: 9, seq: 11, weight_version: 13, byte_len: 5 };
+        let h = EnvelopeHeader { actor_id: 7, incarnation: 9, seq: 11, weight_version: 13, byte_len: 5 };
         let bytes = encode(&h, b"hello");
         assert_eq!(&bytes[..4], b"CMCK");
-        let (back, payload) = parse_chunk(&bytes, 100).unwrap();
+        let (back, payload) = parse_envelope(&bytes, 100).unwrap();
         assert_eq!(back, h);
         assert_eq!(payload, b"hello");
         for cut in 0..bytes.len() {
-            assert_eq!(parse_chunk(&bytes[..cut], 100).unwrap_err().0, ACK_MALFORMED, "cut at {cut}");
+            assert_eq!(parse_envelope(&bytes[..cut], 100).unwrap_err().0, ACK_MALFORMED, "cut at {cut}");
         }
         let mut bad = bytes.clone();
         bad[0] ^= 1;
-        assert_eq!(parse_chunk(&bad, 100).unwrap_err().0, ACK_MALFORMED);
+        assert_eq!(parse_envelope(&bad, 100).unwrap_err().0, ACK_MALFORMED);
         let mut bad = bytes.clone();
         bad[4] = 9;
-        assert_eq!(parse_chunk(&bad, 100).unwrap_err().0, ACK_MALFORMED);
-        assert_eq!(parse_chunk(&bytes, 4).unwrap_err().0, ACK_TOO_LARGE);
+        assert_eq!(parse_envelope(&bad, 100).unwrap_err().0, ACK_MALFORMED);
+        assert_eq!(parse_envelope(&bytes, 4).unwrap_err().0, ACK_TOO_LARGE);
     }
 
     #[test]

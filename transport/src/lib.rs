@@ -2,9 +2,10 @@
 //! versioned weights from the learner to the actors, over iceoryx2 shared memory (same host,
 //! [`ipc`]) and tonic gRPC (any host, [`grpc`]).
 //!
-//! Payloads are opaque bytes here (the learner crate encodes trajectories and weights). A chunk
-//! carries a [`ChunkHeader`] (actor id, incarnation, sequence number, weight version, byte length);
-//! weights carry a monotonically increasing version.
+//! Payloads are opaque bytes here (`cogmap_rollout` encodes trajectories and weights). A chunk
+//! travels as an [`Envelope`]: the encoded bytes and an [`EnvelopeHeader`] (actor id, incarnation,
+//! sequence number, weight version, byte length), which is the transport's bookkeeping and not the
+//! trajectory's own `cogmap_rollout::ChunkHeader`. Weights carry a monotonically increasing version.
 //!
 //! Each role sees a transport through one trait, so its logic is tested without a network:
 //! - [`ChunkSink`] (actor): blocking `send`, a bounded window of unacknowledged chunks; a chunk is
@@ -29,15 +30,15 @@ pub use pool::BufferPool;
 pub use prost::bytes::Bytes;
 pub use queue::ChunkQueue;
 
-/// Bytes of the chunk header in the iceoryx2 wire layout (see [`ipc`]).
-pub const CHUNK_HEADER_LEN: usize = 48;
+/// Bytes of the envelope header in the iceoryx2 wire layout (see [`ipc`]).
+pub const ENVELOPE_HEADER_LEN: usize = 48;
 
 /// Default largest chunk payload (64 MiB).
 pub const DEFAULT_MAX_CHUNK_BYTES: usize = 64 << 20;
 
-/// Who sent a chunk and against which weights it was produced.
+/// Who sent a chunk, in which order, and against which weights it was produced.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct ChunkHeader {
+pub struct EnvelopeHeader {
     /// The actor that produced the chunk.
     pub actor_id: u64,
     /// The actor's incarnation (a restarted actor gets a new one).
@@ -50,11 +51,11 @@ pub struct ChunkHeader {
     pub byte_len: u64,
 }
 
-/// One trajectory chunk as the learner receives it.
+/// One encoded trajectory chunk as the learner receives it.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Chunk {
+pub struct Envelope {
     /// Origin and size.
-    pub header: ChunkHeader,
+    pub header: EnvelopeHeader,
     /// The encoded trajectory (opaque to this crate).
     pub payload: Bytes,
 }
@@ -161,9 +162,9 @@ pub trait ChunkSink {
 pub trait ChunkSource {
     /// The next chunk, waiting at most `timeout`; `Ok(None)` when none arrived in time,
     /// `Err(Closed)` once the queue is closed and empty.
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError>;
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Envelope>, TransportError>;
     /// The next chunk if one is waiting.
-    fn try_recv(&self) -> Option<Chunk>;
+    fn try_recv(&self) -> Option<Envelope>;
     /// Chunks waiting.
     fn queue_depth(&self) -> usize;
     /// Most chunks the queue holds before the actors are slowed down.

@@ -6,19 +6,19 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use crate::{Chunk, ChunkSource, TransportError};
+use crate::{ChunkSource, Envelope, TransportError};
 
 /// Why a chunk was handed back by a push.
 #[derive(Debug)]
 pub enum PushError {
     /// The queue stayed full for the whole timeout.
-    Full(Chunk),
+    Full(Envelope),
     /// The queue is closed.
-    Closed(Chunk),
+    Closed(Envelope),
 }
 
 struct State {
-    chunks: VecDeque<Chunk>,
+    chunks: VecDeque<Envelope>,
     closed: bool,
 }
 
@@ -60,7 +60,7 @@ impl ChunkQueue {
     }
 
     /// Appends `chunk` if there is room now.
-    pub fn try_push(&self, chunk: Chunk) -> Result<(), PushError> {
+    pub fn try_push(&self, chunk: Envelope) -> Result<(), PushError> {
         let mut s = self.lock();
         if s.closed {
             return Err(PushError::Closed(chunk));
@@ -75,7 +75,7 @@ impl ChunkQueue {
     }
 
     /// Appends `chunk`, waiting at most `timeout` for room (blocking; for threads).
-    pub fn push_timeout(&self, chunk: Chunk, timeout: Duration) -> Result<(), PushError> {
+    pub fn push_timeout(&self, chunk: Envelope, timeout: Duration) -> Result<(), PushError> {
         let deadline = Instant::now() + timeout;
         let mut s = self.lock();
         loop {
@@ -98,7 +98,7 @@ impl ChunkQueue {
 
     /// Appends `chunk`, waiting for room (async; for tokio tasks). Hands the chunk back if the
     /// queue is closed.
-    pub async fn push(&self, mut chunk: Chunk) -> Result<(), Chunk> {
+    pub async fn push(&self, mut chunk: Envelope) -> Result<(), Envelope> {
         loop {
             let notified = std::pin::pin!(self.space.notified());
             let mut notified = notified;
@@ -144,7 +144,7 @@ impl ChunkQueue {
 }
 
 impl ChunkSource for ChunkQueue {
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError> {
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Envelope>, TransportError> {
         let deadline = Instant::now() + timeout;
         let mut s = self.lock();
         loop {
@@ -164,7 +164,7 @@ impl ChunkSource for ChunkQueue {
         }
     }
 
-    fn try_recv(&self) -> Option<Chunk> {
+    fn try_recv(&self) -> Option<Envelope> {
         let chunk = self.lock().chunks.pop_front();
         if chunk.is_some() {
             self.popped();
@@ -186,11 +186,11 @@ impl ChunkSource for ChunkQueue {
 }
 
 impl<T: ChunkSource + ?Sized> ChunkSource for Arc<T> {
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError> {
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Envelope>, TransportError> {
         (**self).recv_timeout(timeout)
     }
 
-    fn try_recv(&self) -> Option<Chunk> {
+    fn try_recv(&self) -> Option<Envelope> {
         (**self).try_recv()
     }
 
@@ -211,11 +211,11 @@ impl<T: ChunkSource + ?Sized> ChunkSource for Arc<T> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use crate::{Bytes, ChunkHeader};
+    use crate::{Bytes, EnvelopeHeader};
 
-    fn chunk(seq: u64) -> Chunk {
-        Chunk {
-            header: ChunkHeader { actor_id: 1, incarnation: 0, seq, weight_version: 0, byte_len: 1 },
+    fn chunk(seq: u64) -> Envelope {
+        Envelope {
+            header: EnvelopeHeader { actor_id: 1, incarnation: 0, seq, weight_version: 0, byte_len: 1 },
             payload: Bytes::from(vec![seq as u8]),
         }
     }

@@ -15,7 +15,7 @@ use cogmap_transport::ipc::{
     IpcWeightSource,
 };
 use cogmap_transport::{
-    Bytes, Chunk, ChunkQueue, ChunkSink, ChunkSource, Reconnect, TransportError, WeightPublisher, WeightSource,
+    Bytes, ChunkQueue, ChunkSink, ChunkSource, Envelope, Reconnect, TransportError, WeightPublisher, WeightSource,
 };
 
 const DEADLINE: Duration = Duration::from_secs(30);
@@ -39,7 +39,7 @@ fn payloads() -> Vec<Vec<u8>> {
     sizes.iter().enumerate().map(|(k, &n)| cogmap_transport::bench::payload(n, 100 + k as u64).to_vec()).collect()
 }
 
-fn recv_n(queue: &ChunkQueue, n: usize) -> Vec<Chunk> {
+fn recv_n(queue: &ChunkQueue, n: usize) -> Vec<Envelope> {
     let start = Instant::now();
     let mut out = Vec::new();
     while out.len() < n {
@@ -114,7 +114,7 @@ fn grpc_sink(addr: &str, actor: u64, window: usize) -> GrpcChunkSink {
 }
 
 /// Sends `payloads` and returns what the learner received.
-fn send_all(sink: &mut dyn ChunkSink, queue: &ChunkQueue, payloads: &[Vec<u8>]) -> Vec<Chunk> {
+fn send_all(sink: &mut dyn ChunkSink, queue: &ChunkQueue, payloads: &[Vec<u8>]) -> Vec<Envelope> {
     std::thread::scope(|s| {
         let receiver = s.spawn(|| recv_n(queue, payloads.len()));
         for (k, p) in payloads.iter().enumerate() {
@@ -126,7 +126,7 @@ fn send_all(sink: &mut dyn ChunkSink, queue: &ChunkQueue, payloads: &[Vec<u8>]) 
     })
 }
 
-fn check_delivery(got: &[Chunk], payloads: &[Vec<u8>], actor: u64) {
+fn check_delivery(got: &[Envelope], payloads: &[Vec<u8>], actor: u64) {
     assert_eq!(got.len(), payloads.len());
     for (k, (c, p)) in got.iter().zip(payloads).enumerate() {
         assert_eq!(c.header.actor_id, actor);

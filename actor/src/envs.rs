@@ -29,7 +29,7 @@ use cogmap_sim::procgen::Split;
 use cogmap_transport::Reconnect;
 use tonic::Code;
 
-use crate::{ActorError, mix, sleep_unless};
+use crate::{ActorError, mix};
 
 /// One environment's observation as the policy's input planes (one `Vec` per plane, in
 /// [`PolicyConfig::inputs`] order).
@@ -402,28 +402,23 @@ impl RemoteEnvs {
         stop: &AtomicBool,
         deadline: Option<Instant>,
     ) -> Result<Option<Vec<Planes>>, ActorError> {
-        let mut delays = self.cfg.reconnect.delays();
-        loop {
-            if stop.load(Ordering::Acquire) {
-                return Ok(None);
-            }
+        let reconnect = self.cfg.reconnect.clone();
+        let attempt = || {
             let attempt = self.attempts.fetch_add(1, Ordering::AcqRel) + 1;
-            match self.create(k) {
+            let created = self.create(k);
+            match &created {
                 Ok(planes) => {
                     tracing::info!(server = %self.servers[k].addr, envs = planes.len(), attempt, "environments created");
-                    return Ok(Some(planes));
                 }
-                Err(ActorError::EnvServer { addr, source }) if retryable(&source) => {
-                    if deadline.is_some_and(|d| Instant::now() >= d) {
-                        return Err(ActorError::EnvServer { addr, source });
-                    }
-                    let delay = delays.next().unwrap_or(self.cfg.reconnect.max_delay);
-                    tracing::warn!(server = %addr, attempt, "env-server unavailable ({source}); retrying in {delay:?}");
-                    sleep_unless(stop, delay);
+                Err(ActorError::EnvServer { addr, source }) if retryable(source) => {
+                    tracing::warn!(server = %addr, attempt, "env-server unavailable ({source}); retrying");
                 }
-                Err(e) => return Err(e),
+                Err(_) => {}
             }
-        }
+            created
+        };
+        let retry = |e: &ActorError| matches!(e, ActorError::EnvServer { source, .. } if retryable(source));
+        reconnect.retry_until(deadline, Some(stop), attempt, retry)
     }
 
     /// One attempt: (re)connects server `k`, creates its environments and returns their planes.

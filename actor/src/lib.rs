@@ -12,7 +12,6 @@ pub mod envs;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 
 use candle_core::Device;
 use cogmap_env_server::client::ClientError;
@@ -24,7 +23,7 @@ use cogmap_rollout::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyReplica
 use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::render::Camera;
-use cogmap_transport::{ChunkSink, Reconnect, TransportError, WeightSource};
+use cogmap_transport::{ChunkSink, Reconnect, TransportError, WeightSource, sleep_unless};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -396,17 +395,6 @@ impl Actor {
             tracing::debug!("final flush: {e}");
         }
         Ok(self.stats)
-    }
-}
-
-/// Sleeps `total` in short steps, returning early once `stop` is set.
-fn sleep_unless(stop: &AtomicBool, total: Duration) {
-    let step = Duration::from_millis(20);
-    let mut left = total;
-    while !left.is_zero() && !stop.load(Ordering::Acquire) {
-        let d = left.min(step);
-        std::thread::sleep(d);
-        left -= d;
     }
 }
 

@@ -24,7 +24,8 @@ pub mod ipc;
 pub mod pool;
 mod queue;
 
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 pub use pool::BufferPool;
 pub use prost::bytes::Bytes;
@@ -223,26 +224,63 @@ impl Reconnect {
             .build()
     }
 
-    /// Runs `attempt` until it succeeds, fails with an error `retry` does not accept, or
-    /// `give_up_after` passed (then the last error).
-    pub fn retry_blocking<T>(
+    /// Runs `attempt` until it succeeds (`Ok(Some)`), fails with an error `retry` does not accept
+    /// or a retryable one once `deadline` passed (that error), or `stop` is set (`Ok(None)`).
+    /// Sleeps the backoff delays between attempts (never past `deadline`), waking early for
+    /// `stop`. Every reconnection loop (the transports', the actor's env-servers') is this one.
+    pub fn retry_until<T, E: std::fmt::Display>(
         &self,
-        mut attempt: impl FnMut() -> Result<T, TransportError>,
-        retry: impl Fn(&TransportError) -> bool,
-    ) -> Result<T, TransportError> {
-        let start = std::time::Instant::now();
+        deadline: Option<Instant>,
+        stop: Option<&AtomicBool>,
+        mut attempt: impl FnMut() -> Result<T, E>,
+        retry: impl Fn(&E) -> bool,
+    ) -> Result<Option<T>, E> {
         let mut delays = self.delays();
         loop {
+            if stop.is_some_and(|s| s.load(Ordering::Acquire)) {
+                return Ok(None);
+            }
             match attempt() {
-                Ok(v) => return Ok(v),
-                Err(e) if retry(&e) && start.elapsed() < self.give_up_after => {
+                Ok(v) => return Ok(Some(v)),
+                Err(e) if retry(&e) => {
+                    let now = Instant::now();
+                    if deadline.is_some_and(|d| now >= d) {
+                        return Err(e);
+                    }
                     let delay = delays.next().unwrap_or(self.max_delay);
-                    tracing::debug!("reconnect in {delay:?}: {e}");
-                    std::thread::sleep(delay.min(self.give_up_after.saturating_sub(start.elapsed())));
+                    let delay = deadline.map_or(delay, |d| delay.min(d - now));
+                    tracing::debug!("retry in {delay:?}: {e}");
+                    match stop {
+                        Some(stop) => sleep_unless(stop, delay),
+                        None => std::thread::sleep(delay),
+                    }
                 }
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// Runs `attempt` until it succeeds, fails with an error `retry` does not accept, or
+    /// `give_up_after` passed (then the last error).
+    pub fn retry_blocking<T>(
+        &self,
+        attempt: impl FnMut() -> Result<T, TransportError>,
+        retry: impl Fn(&TransportError) -> bool,
+    ) -> Result<T, TransportError> {
+        let deadline = Instant::now() + self.give_up_after;
+        // without a stop flag the loop ends only with a value or an error
+        self.retry_until(Some(deadline), None, attempt, retry)?.ok_or(TransportError::Closed)
+    }
+}
+
+/// Sleeps `total` in short steps, returning early once `stop` is set.
+pub fn sleep_unless(stop: &AtomicBool, total: Duration) {
+    let step = Duration::from_millis(20);
+    let mut left = total;
+    while !left.is_zero() && !stop.load(Ordering::Acquire) {
+        let d = left.min(step);
+        std::thread::sleep(d);
+        left -= d;
     }
 }
 

@@ -5,6 +5,7 @@ use cogmap_models::nets::PolicyVariant;
 use cogmap_models::nets::{Model, Policy};
 use cogmap_sim::procgen::{Split, generate_split};
 use cogmap_transport::{Bytes, Weights};
+use std::time::Duration;
 
 /// Keeps every payload; `fail` makes the next sends report a lost learner.
 #[derive(Default)]

@@ -138,37 +138,28 @@ pub trait Reply: Debug + IceoryxSend + 'static {
     fn receive(pending: &Pending<Self>) -> Result<Option<Response<Svc, Self, ()>>, ReceiveError>;
 }
 
-impl Reply for u64 {
-    fn open_or_create(
-        b: RrBuilder<[u8], (), Self, (), Svc>,
-    ) -> Result<RrFactory<Self>, RequestResponseOpenOrCreateError> {
-        b.open_or_create()
-    }
+/// The two impls differ only in which inherent iceoryx2 methods they name.
+macro_rules! impl_reply {
+    ($($payload:ty),*) => {$(
+        impl Reply for $payload {
+            fn open_or_create(
+                b: RrBuilder<[u8], (), Self, (), Svc>,
+            ) -> Result<RrFactory<Self>, RequestResponseOpenOrCreateError> {
+                b.open_or_create()
+            }
 
-    fn open(b: RrBuilder<[u8], (), Self, (), Svc>) -> Result<RrFactory<Self>, RequestResponseOpenError> {
-        b.open()
-    }
+            fn open(b: RrBuilder<[u8], (), Self, (), Svc>) -> Result<RrFactory<Self>, RequestResponseOpenError> {
+                b.open()
+            }
 
-    fn receive(pending: &Pending<Self>) -> Result<Option<Response<Svc, Self, ()>>, ReceiveError> {
-        pending.receive()
-    }
+            fn receive(pending: &Pending<Self>) -> Result<Option<Response<Svc, Self, ()>>, ReceiveError> {
+                pending.receive()
+            }
+        }
+    )*};
 }
 
-impl Reply for [u8] {
-    fn open_or_create(
-        b: RrBuilder<[u8], (), Self, (), Svc>,
-    ) -> Result<RrFactory<Self>, RequestResponseOpenOrCreateError> {
-        b.open_or_create()
-    }
-
-    fn open(b: RrBuilder<[u8], (), Self, (), Svc>) -> Result<RrFactory<Self>, RequestResponseOpenError> {
-        b.open()
-    }
-
-    fn receive(pending: &Pending<Self>) -> Result<Option<Response<Svc, Self, ()>>, ReceiveError> {
-        pending.receive()
-    }
-}
+impl_reply!(u64, [u8]);
 
 /// The size of an endpoint, fixed by the server that creates it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -377,19 +368,12 @@ impl<Res: Reply + ?Sized> ClientEnd<Res> {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(ice("create the client port (too many clients?)"))?;
-        let listener = node
-            .service_builder(&names.wake_clients)
-            .event()
-            .open()
-            .map_err(|_| no_server())?
+        let event = |name: &ServiceName| node.service_builder(name).event().open().map_err(|_| no_server());
+        let listener = event(&names.wake_clients)?
             .listener_builder()
             .create()
             .map_err(ice("create the client's listener (too many clients?)"))?;
-        let notifier = node
-            .service_builder(&names.wake_server)
-            .event()
-            .open()
-            .map_err(|_| no_server())?
+        let notifier = event(&names.wake_server)?
             .notifier_builder()
             .create()
             .map_err(ice("create the client's notifier (too many clients?)"))?;

@@ -266,7 +266,10 @@ fn load_or_new(cfg: &ServeConfig, ckdir: &CheckpointDir) -> Result<Learner, Serv
 
 /// The chunks of one intake round: decoded and applied; bytes that do not decode are refused and
 /// counted as invalid by the learner, like chunks that fail validation.
-pub fn apply_received(learner: &mut Learner, batch: &[cogmap_transport::Chunk]) -> Result<ApplyOutcome, LearnerError> {
+pub fn apply_received(
+    learner: &mut Learner,
+    batch: &[cogmap_transport::Envelope],
+) -> Result<ApplyOutcome, LearnerError> {
     let encoded = batch.iter().map(|c| {
         let h = cogmap_rollout::ChunkHeader {
             actor_id: c.header.actor_id,
@@ -498,8 +501,8 @@ mod tests {
     #[test]
     fn undecodable_bytes_from_the_transport_are_refused_as_invalid() {
         let mut learner = Learner::new(crate::learner::tests::tiny_config()).unwrap();
-        let chunk = |seq, payload: Vec<u8>| cogmap_transport::Chunk {
-            header: cogmap_transport::ChunkHeader {
+        let chunk = |seq, payload: Vec<u8>| cogmap_transport::Envelope {
+            header: cogmap_transport::EnvelopeHeader {
                 actor_id: 4,
                 incarnation: 1,
                 seq,

@@ -2,9 +2,10 @@
 //! versioned weights from the learner to the actors, over iceoryx2 shared memory (same host,
 //! [`ipc`]) and tonic gRPC (any host, [`grpc`]).
 //!
-//! Payloads are opaque bytes here (the learner crate encodes trajectories and weights). A chunk
-//! carries a [`ChunkHeader`] (actor id, incarnation, sequence number, weight version, byte length);
-//! weights carry a monotonically increasing version.
+//! Payloads are opaque bytes here (`cogmap_rollout` encodes trajectories and weights). A chunk
+//! travels as an [`Envelope`]: the encoded bytes and an [`EnvelopeHeader`] (actor id, incarnation,
+//! sequence number, weight version, byte length), which is the transport's bookkeeping and not the
+//! trajectory's own `cogmap_rollout::ChunkHeader`. Weights carry a monotonically increasing version.
 //!
 //! Each role sees a transport through one trait, so its logic is tested without a network:
 //! - [`ChunkSink`] (actor): blocking `send`, a bounded window of unacknowledged chunks; a chunk is
@@ -23,21 +24,22 @@ pub mod ipc;
 pub mod pool;
 mod queue;
 
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 pub use pool::BufferPool;
 pub use prost::bytes::Bytes;
 pub use queue::ChunkQueue;
 
-/// Bytes of the chunk header in the iceoryx2 wire layout (see [`ipc`]).
-pub const CHUNK_HEADER_LEN: usize = 48;
+/// Bytes of the envelope header in the iceoryx2 wire layout (see [`ipc`]).
+pub const ENVELOPE_HEADER_LEN: usize = 48;
 
 /// Default largest chunk payload (64 MiB).
 pub const DEFAULT_MAX_CHUNK_BYTES: usize = 64 << 20;
 
-/// Who sent a chunk and against which weights it was produced.
+/// Who sent a chunk, in which order, and against which weights it was produced.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct ChunkHeader {
+pub struct EnvelopeHeader {
     /// The actor that produced the chunk.
     pub actor_id: u64,
     /// The actor's incarnation (a restarted actor gets a new one).
@@ -50,11 +52,11 @@ pub struct ChunkHeader {
     pub byte_len: u64,
 }
 
-/// One trajectory chunk as the learner receives it.
+/// One encoded trajectory chunk as the learner receives it.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Chunk {
+pub struct Envelope {
     /// Origin and size.
-    pub header: ChunkHeader,
+    pub header: EnvelopeHeader,
     /// The encoded trajectory (opaque to this crate).
     pub payload: Bytes,
 }
@@ -126,6 +128,17 @@ pub enum TransportError {
     Grpc(String),
 }
 
+impl From<cogmap_shm::ShmError> for TransportError {
+    fn from(e: cogmap_shm::ShmError) -> Self {
+        use cogmap_shm::ShmError;
+        match e {
+            ShmError::InvalidName(name) => TransportError::InvalidName(name),
+            ShmError::NoServer(name) => TransportError::NoPeer(format!("ipc:{name}")),
+            ShmError::Iceoryx(m) => TransportError::Iceoryx(m),
+        }
+    }
+}
+
 /// The actor's end of the chunk channel.
 pub trait ChunkSink {
     /// Sends one chunk produced with weights `weight_version` and returns its sequence number.
@@ -150,9 +163,9 @@ pub trait ChunkSink {
 pub trait ChunkSource {
     /// The next chunk, waiting at most `timeout`; `Ok(None)` when none arrived in time,
     /// `Err(Closed)` once the queue is closed and empty.
-    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Chunk>, TransportError>;
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Envelope>, TransportError>;
     /// The next chunk if one is waiting.
-    fn try_recv(&self) -> Option<Chunk>;
+    fn try_recv(&self) -> Option<Envelope>;
     /// Chunks waiting.
     fn queue_depth(&self) -> usize;
     /// Most chunks the queue holds before the actors are slowed down.
@@ -211,26 +224,63 @@ impl Reconnect {
             .build()
     }
 
-    /// Runs `attempt` until it succeeds, fails with an error `retry` does not accept, or
-    /// `give_up_after` passed (then the last error).
-    pub fn retry_blocking<T>(
+    /// Runs `attempt` until it succeeds (`Ok(Some)`), fails with an error `retry` does not accept
+    /// or a retryable one once `deadline` passed (that error), or `stop` is set (`Ok(None)`).
+    /// Sleeps the backoff delays between attempts (never past `deadline`), waking early for
+    /// `stop`. Every reconnection loop (the transports', the actor's env-servers') is this one.
+    pub fn retry_until<T, E: std::fmt::Display>(
         &self,
-        mut attempt: impl FnMut() -> Result<T, TransportError>,
-        retry: impl Fn(&TransportError) -> bool,
-    ) -> Result<T, TransportError> {
-        let start = std::time::Instant::now();
+        deadline: Option<Instant>,
+        stop: Option<&AtomicBool>,
+        mut attempt: impl FnMut() -> Result<T, E>,
+        retry: impl Fn(&E) -> bool,
+    ) -> Result<Option<T>, E> {
         let mut delays = self.delays();
         loop {
+            if stop.is_some_and(|s| s.load(Ordering::Acquire)) {
+                return Ok(None);
+            }
             match attempt() {
-                Ok(v) => return Ok(v),
-                Err(e) if retry(&e) && start.elapsed() < self.give_up_after => {
+                Ok(v) => return Ok(Some(v)),
+                Err(e) if retry(&e) => {
+                    let now = Instant::now();
+                    if deadline.is_some_and(|d| now >= d) {
+                        return Err(e);
+                    }
                     let delay = delays.next().unwrap_or(self.max_delay);
-                    tracing::debug!("reconnect in {delay:?}: {e}");
-                    std::thread::sleep(delay.min(self.give_up_after.saturating_sub(start.elapsed())));
+                    let delay = deadline.map_or(delay, |d| delay.min(d - now));
+                    tracing::debug!("retry in {delay:?}: {e}");
+                    match stop {
+                        Some(stop) => sleep_unless(stop, delay),
+                        None => std::thread::sleep(delay),
+                    }
                 }
                 Err(e) => return Err(e),
             }
         }
+    }
+
+    /// Runs `attempt` until it succeeds, fails with an error `retry` does not accept, or
+    /// `give_up_after` passed (then the last error).
+    pub fn retry_blocking<T>(
+        &self,
+        attempt: impl FnMut() -> Result<T, TransportError>,
+        retry: impl Fn(&TransportError) -> bool,
+    ) -> Result<T, TransportError> {
+        let deadline = Instant::now() + self.give_up_after;
+        // without a stop flag the loop ends only with a value or an error
+        self.retry_until(Some(deadline), None, attempt, retry)?.ok_or(TransportError::Closed)
+    }
+}
+
+/// Sleeps `total` in short steps, returning early once `stop` is set.
+pub fn sleep_unless(stop: &AtomicBool, total: Duration) {
+    let step = Duration::from_millis(20);
+    let mut left = total;
+    while !left.is_zero() && !stop.load(Ordering::Acquire) {
+        let d = left.min(step);
+        std::thread::sleep(d);
+        left -= d;
     }
 }
 

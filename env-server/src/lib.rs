@@ -1,8 +1,10 @@
 //! The EnvService: the simulator's environments behind the wire. A transport-neutral pool of
 //! environments (`pool`) is served over gRPC (`grpc`) and iceoryx2 shared memory (`ipc`); the
 //! client side (`client`) is one `EnvClient` trait, so callers and tests are written once for both
-//! transports. The simulator itself is the `cogmap-sim` crate.
+//! transports. The simulator itself is the `cogmap-sim` crate. `bench` is the workload of
+//! `cogmap bench env`.
 
+pub mod bench;
 pub mod client;
 pub mod grpc;
 pub mod ipc;

@@ -29,6 +29,24 @@ pub enum BenchError {
     /// `steps` or `threads` was zero.
     #[error("steps and threads must be positive")]
     Empty,
+    /// Timing one network failed.
+    #[error("timing the {net} on {threads} threads: {source}")]
+    Network {
+        /// The network's name.
+        net: &'static str,
+        /// The threads it ran on.
+        threads: usize,
+        /// Why.
+        source: Box<BenchError>,
+    },
+    /// Timing the reference net failed.
+    #[error("timing the reference net on {implementation:?} ops: {source}")]
+    Reference {
+        /// Which ops it used.
+        implementation: RefImpl,
+        /// Why.
+        source: Box<BenchError>,
+    },
 }
 
 /// Which implementation of the convolutions, pooling and up-sampling the reference net uses.
@@ -393,6 +411,127 @@ pub fn network_throughput(
     })
 }
 
+/// What `cogmap bench models` runs.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ModelsBenchConfig {
+    /// Timed training steps of the reference net (after warm-up); the medians are reported.
+    pub steps: usize,
+    /// Threads (`None`: rayon's default, every core).
+    pub threads: Option<usize>,
+    /// Also time the reference net on stock candle (at most 5 steps: it is ~5x slower).
+    pub stock: bool,
+    /// Samples per batch of the per-network throughput runs.
+    pub batch: usize,
+    /// Timed passes per network and thread count (after one warm-up); medians are reported.
+    pub iters: usize,
+    /// Run the per-network throughput runs (on one thread and on `threads`).
+    pub networks: bool,
+}
+
+impl Default for ModelsBenchConfig {
+    fn default() -> Self {
+        ModelsBenchConfig { steps: 20, threads: None, stock: true, batch: 32, iters: 5, networks: true }
+    }
+}
+
+/// What the model benchmarks report while they run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ModelsBenchEvent<'a> {
+    /// One network was timed on some threads.
+    Network(&'a NetThroughput),
+    /// The reference net's step was timed.
+    Reference(&'a ReferenceTiming),
+}
+
+/// The figures of `cogmap bench models`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ModelsBenchReport {
+    /// Median training step of the reference net on cogmap's ops, ms.
+    pub reference_step_ms: f64,
+    /// Its forward pass and loss, ms.
+    pub reference_forward_ms: f64,
+    /// Its backward pass, ms.
+    pub reference_backward_ms: f64,
+    /// Its AdamW step, ms.
+    pub reference_optimizer_ms: f64,
+    /// The same step on stock candle, ms (when timed).
+    pub stock_candle_reference_step_ms: Option<f64>,
+    /// Threads of the reference step and of the multi-threaded network runs.
+    pub threads: usize,
+    /// Timed reference steps.
+    pub steps: usize,
+    /// Samples per batch of the network runs.
+    pub batch: usize,
+    /// Every network's throughput; in JSON, one object per network name with its `parameters` and
+    /// `forward_samples_per_sec_<T>t` and `train_samples_per_sec_<T>t` per thread count T.
+    #[serde(serialize_with = "by_network")]
+    pub networks: Vec<NetThroughput>,
+}
+
+fn by_network<S: serde::Serializer>(runs: &[NetThroughput], s: S) -> Result<S::Ok, S::Error> {
+    use std::collections::BTreeMap;
+    let mut map: BTreeMap<&str, BTreeMap<String, serde_json::Value>> = BTreeMap::new();
+    for r in runs {
+        let entry = map.entry(r.net.name()).or_default();
+        entry.insert("parameters".into(), r.parameters.into());
+        entry.insert(format!("forward_samples_per_sec_{}t", r.threads), r.forward_samples_per_sec.into());
+        entry.insert(format!("train_samples_per_sec_{}t", r.threads), r.train_samples_per_sec.into());
+    }
+    map.serialize(s)
+}
+
+/// Runs the model benchmarks: every network on one thread and on `threads` (if more), then the
+/// reference net's step on cogmap's ops and, if asked, on stock candle. Reports each timing to
+/// `progress` as it is taken.
+pub fn run_models_bench(
+    config: &ModelsBenchConfig,
+    progress: &mut dyn FnMut(ModelsBenchEvent<'_>),
+) -> Result<ModelsBenchReport, BenchError> {
+    let threads = config.threads.unwrap_or_else(rayon::current_num_threads);
+    let mut networks = Vec::new();
+    if config.networks {
+        let mut counts = vec![1];
+        if threads > 1 {
+            counts.push(threads);
+        }
+        for net in NetKind::ALL {
+            for &t in &counts {
+                let r = network_throughput(net, t, config.batch, config.iters).map_err(|e| BenchError::Network {
+                    net: net.name(),
+                    threads: t,
+                    source: Box::new(e),
+                })?;
+                progress(ModelsBenchEvent::Network(&r));
+                networks.push(r);
+            }
+        }
+    }
+    let reference = |implementation, steps| {
+        reference_step_with(implementation, threads, steps)
+            .map_err(|e| BenchError::Reference { implementation, source: Box::new(e) })
+    };
+    let ours = reference(RefImpl::Cogmap, config.steps)?;
+    progress(ModelsBenchEvent::Reference(&ours));
+    let stock = if config.stock {
+        let t = reference(RefImpl::StockCandle, config.steps.min(5))?;
+        progress(ModelsBenchEvent::Reference(&t));
+        Some(t.total_ms)
+    } else {
+        None
+    };
+    Ok(ModelsBenchReport {
+        reference_step_ms: ours.total_ms,
+        reference_forward_ms: ours.forward_ms,
+        reference_backward_ms: ours.backward_ms,
+        reference_optimizer_ms: ours.optimizer_ms,
+        stock_candle_reference_step_ms: stock,
+        threads,
+        steps: config.steps,
+        batch: config.batch,
+        networks,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -451,5 +590,32 @@ mod tests {
         }
         let last = forward().unwrap().to_scalar::<f32>().unwrap();
         assert!(last < 0.1 * first, "loss went from {first} to {last}");
+    }
+
+    #[test]
+    fn the_report_lists_every_network_by_name_and_thread_count() {
+        let config = ModelsBenchConfig { steps: 1, threads: Some(2), stock: false, batch: 2, iters: 1, networks: true };
+        let mut seen = Vec::new();
+        let report = run_models_bench(&config, &mut |e| {
+            seen.push(match e {
+                ModelsBenchEvent::Network(r) => format!("{}:{}", r.net.name(), r.threads),
+                ModelsBenchEvent::Reference(t) => format!("{:?}", t.implementation),
+            })
+        })
+        .unwrap();
+        assert_eq!(seen.len(), 2 * NetKind::ALL.len() + 1, "{seen:?}");
+        assert_eq!(seen.last().map(String::as_str), Some("Cogmap"));
+        let v = serde_json::to_value(&report).unwrap();
+        assert_eq!(v["stock_candle_reference_step_ms"], serde_json::Value::Null);
+        assert_eq!(v["threads"], 2);
+        for net in NetKind::ALL {
+            let entry = &v["networks"][net.name()];
+            assert!(entry["parameters"].as_u64().unwrap() > 1000, "{v}");
+            for key in ["forward_samples_per_sec_1t", "train_samples_per_sec_2t"] {
+                assert!(entry[key].as_f64().unwrap() > 0.0, "{key} in {v}");
+            }
+        }
+        let skipped = ModelsBenchConfig { networks: false, ..config };
+        assert!(run_models_bench(&skipped, &mut |_| {}).unwrap().networks.is_empty());
     }
 }

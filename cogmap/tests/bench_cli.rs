@@ -29,3 +29,22 @@ fn bench_env_refuses_a_bad_count() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--frames"));
 }
+
+#[test]
+fn bench_transport_measures_both_transports_against_a_child_learner() {
+    let out = Command::new(env!("CARGO_BIN_EXE_cogmap"))
+        .args(["bench", "transport", "--json", "--chunk-sizes", "65536", "--seconds", "0.2", "--rtt-samples", "10"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let last = stdout.lines().last().expect("a JSON line");
+    let v: serde_json::Value = serde_json::from_str(last).unwrap();
+    assert_eq!(v["chunk_sizes"], serde_json::json!([65536, 1 << 20]), "{last}");
+    assert_eq!(v["between_processes"], serde_json::json!(true));
+    for t in ["ipc", "grpc"] {
+        let x = v[format!("{t}_mb_per_sec")].as_f64().unwrap_or_else(|| panic!("{t}_mb_per_sec missing in {last}"));
+        assert!(x > 0.0, "{t}: {x}");
+        assert_eq!(v[t].as_array().map(Vec::len), Some(2), "{last}");
+    }
+}

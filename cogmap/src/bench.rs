@@ -202,9 +202,6 @@ pub struct TransportBenchArgs {
     endpoint: Option<String>,
 }
 
-/// The learner side of `bench transport`, run in a child process: serves, prints `READY <endpoint>`,
-/// drains chunks until its stdin closes, then prints `DRAINED <chunks> <bytes> <out of order>`.
-
 /// The learner side of `bench transport`, run in a child process (this executable run again).
 fn transport_child(kind: &str, args: &TransportBenchArgs) -> anyhow::Result<()> {
     let transport = match kind {

@@ -616,7 +616,7 @@ mod tests {
             seconds: 1.5,
             mb_per_sec: 12.6,
             chunks_per_sec: 99.4,
-            ack_p50_us: 3.14,
+            ack_p50_us: 3.04,
             ack_p99_us: f64::NAN,
             rtt_p50_us: 2.25,
             rtt_p99_us: 7.0,
@@ -626,7 +626,7 @@ mod tests {
         assert_eq!(
             v,
             serde_json::json!({"chunk_bytes": 1024, "chunks": 9, "mb_per_sec": 13.0, "chunks_per_sec": 99.0,
-                "ack_p50_us": 3.1, "ack_p99_us": -1.0, "rtt_p50_us": 2.3, "rtt_p99_us": 7.0, "rtt_samples": 10})
+                "ack_p50_us": 3.0, "ack_p99_us": -1.0, "rtt_p50_us": 2.3, "rtt_p99_us": 7.0, "rtt_samples": 10})
         );
     }
 

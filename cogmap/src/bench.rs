@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use cogmap_env_server::bench::{EnvBenchConfig, EnvBenchEvent, run_env_bench};
+use cogmap_experiments::bench::{TrainBenchConfig, run_train_bench};
 use cogmap_models::bench::{ModelsBenchConfig, ModelsBenchEvent, RefImpl, run_models_bench};
 use cogmap_transport::bench::{
     Transport, TransportBenchConfig, TransportBenchEvent, TransportBenchReport, run_transport_bench, serve_child,
@@ -23,7 +24,7 @@ enum BenchWhat {
     Env(EnvBenchArgs),
     /// The networks on the CPU: forward and forward+backward samples/s of every network at its
     /// default size (batch 32) on one thread and on all cores, and one training step of the
-    /// reference net of `shared/bench/torch_conv_step.py` (batch 32x3x64x64, AdamW) with cogmap's
+    /// reference net of `models/bench/torch_conv_step.py` (batch 32x3x64x64, AdamW) with cogmap's
     /// ops and with stock candle side by side.
     Models(ModelsBenchArgs),
     /// Trajectory-chunk transport between an actor (this process) and a learner (a child
@@ -287,102 +288,31 @@ pub struct TrainBenchArgs {
     out: Option<std::path::PathBuf>,
 }
 
-/// What one `cogmap train` run of the bench measured.
-#[derive(Debug, Clone, serde::Serialize)]
-struct TrainRun {
-    transport: String,
-    total_frames: u64,
-    total_updates: u64,
-    train_seconds: f64,
-    wall_seconds: f64,
-    frames_per_sec: f64,
-    updates_per_sec: f64,
-    /// Frames/s between the first and the last metrics line with updates (without start-up).
-    steady_frames_per_sec: Option<f64>,
-    /// Updates/s over the same span.
-    steady_updates_per_sec: Option<f64>,
-    trained_spl: Option<f64>,
-    random_spl: Option<f64>,
-}
-
-/// Rates between the first and the last `metrics.jsonl` line that has updates: (frames/s, updates/s).
-fn steady_rates(metrics_jsonl: &std::path::Path) -> Option<(f64, f64)> {
-    let text = std::fs::read_to_string(metrics_jsonl).ok()?;
-    let points: Vec<(f64, f64, f64)> = text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| Some((v["elapsed_secs"].as_f64()?, v["frames"].as_f64()?, v["updates"].as_f64()?)))
-        .filter(|p| p.2 > 0.0)
-        .collect();
-    let (first, last) = (points.first()?, points.last()?);
-    let dt = last.0 - first.0;
-    (dt > 0.0).then(|| ((last.1 - first.1) / dt, (last.2 - first.2) / dt))
-}
-
-/// Runs `cogmap train --preset P --transport T --seconds N --out DIR` and reads its summary.
-fn train_run(
-    exe: &std::path::Path,
-    args: &TrainBenchArgs,
-    transport: &str,
-    dir: &std::path::Path,
-) -> anyhow::Result<TrainRun> {
-    use std::process::{Command, Stdio};
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let log_path = dir.join("train.log");
-    let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
-    let status = Command::new(exe)
-        .args(["train", "--preset", &args.preset, "--transport", transport, "--seconds", &args.seconds.to_string()])
-        .arg("--out")
-        .arg(dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(log)
-        .status()
-        .context("starting cogmap train")?;
-    if !status.success() {
-        let text = std::fs::read_to_string(&log_path).unwrap_or_default();
-        let tail: Vec<&str> = text.lines().rev().take(20).collect::<Vec<_>>().into_iter().rev().collect();
-        anyhow::bail!("cogmap train over {transport} failed ({status}); the end of its log:\n{}", tail.join("\n"));
-    }
-    let path = dir.join("summary.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    let field = |k: &str| v[k].as_f64().with_context(|| format!("{} has no number {k:?}", path.display()));
-    let (frames, updates, secs) = (field("total_frames")?, field("total_updates")?, field("train_seconds")?);
-    anyhow::ensure!(secs > 0.0, "{}: train_seconds is {secs}", path.display());
-    let steady = steady_rates(&dir.join("metrics.jsonl"));
-    Ok(TrainRun {
-        transport: transport.to_string(),
-        total_frames: frames as u64,
-        total_updates: updates as u64,
-        train_seconds: secs,
-        wall_seconds: v["wall_seconds"].as_f64().unwrap_or(secs),
-        frames_per_sec: frames / secs,
-        updates_per_sec: updates / secs,
-        steady_frames_per_sec: steady.map(|s| s.0),
-        steady_updates_per_sec: steady.map(|s| s.1),
-        trained_spl: v["trained"]["spl"].as_f64(),
-        random_spl: v["random"]["spl"].as_f64(),
-    })
-}
-
 fn bench_train(args: TrainBenchArgs) -> anyhow::Result<()> {
-    for t in &args.transports {
-        anyhow::ensure!(t == "ipc" || t == "grpc", "unknown transport {t:?} (expected ipc or grpc)");
-    }
-    anyhow::ensure!(args.seconds > 0, "--seconds must be at least 1");
-    let exe = std::env::current_exe().context("locating the cogmap executable")?;
-    let (root, temporary) = match &args.out {
-        Some(d) => (d.clone(), false),
-        None => (std::env::temp_dir().join(format!("cogmap-bench-train-{}", std::process::id())), true),
+    let transports = args
+        .transports
+        .iter()
+        .map(|t| match t.as_str() {
+            "ipc" => Ok(Transport::Ipc),
+            "grpc" => Ok(Transport::Grpc),
+            other => anyhow::bail!("unknown transport {other:?} (expected ipc or grpc)"),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let cfg = TrainBenchConfig {
+        exe: std::env::current_exe().context("locating the cogmap executable")?,
+        preset: args.preset.clone(),
+        seconds: args.seconds,
+        transports,
+        out: args.out.clone(),
     };
-    let mut runs = Vec::new();
-    let result = (|| -> anyhow::Result<()> {
-        for t in &args.transports {
+    let summary = run_train_bench(
+        &cfg,
+        &mut |t| {
             if !args.json {
-                eprintln!("training {} over {t} for {} s ...", args.preset, args.seconds);
+                eprintln!("training {} over {} for {} s ...", args.preset, t.name(), args.seconds);
             }
-            let r = train_run(&exe, &args, t, &root.join(t))?;
+        },
+        &mut |r| {
             eprintln!(
                 "{:>4}: {:>7.0} frames/s {:>6.2} updates/s ({} frames, {} updates in {:.1} s; steady {} frames/s)",
                 r.transport,
@@ -393,36 +323,8 @@ fn bench_train(args: TrainBenchArgs) -> anyhow::Result<()> {
                 r.train_seconds,
                 r.steady_frames_per_sec.map_or("-".to_string(), |f| format!("{f:.0}"))
             );
-            runs.push(r);
-        }
-        Ok(())
-    })();
-    if temporary && let Err(e) = std::fs::remove_dir_all(&root) {
-        tracing::warn!("removing {}: {e}", root.display());
-    }
-    result?;
-    let find = |t: &str| runs.iter().find(|r| r.transport == t);
-    let round1 = |v: f64| (v * 10.0).round() / 10.0;
-    let round2 = |v: f64| (v * 100.0).round() / 100.0;
-    let mut summary = serde_json::json!({
-        "preset": args.preset,
-        "seconds": args.seconds,
-        "between_processes": true,
-    });
-    for t in ["ipc", "grpc"] {
-        if let Some(r) = find(t) {
-            summary[format!("{t}_frames_per_sec")] = round1(r.frames_per_sec).into();
-            summary[format!("{t}_updates_per_sec")] = round2(r.updates_per_sec).into();
-            summary[format!("{t}_steady_frames_per_sec")] = r.steady_frames_per_sec.map(round1).into();
-            summary[format!("{t}_steady_updates_per_sec")] = r.steady_updates_per_sec.map(round2).into();
-        }
-    }
-    if let (Some(i), Some(g)) = (find("ipc"), find("grpc"))
-        && g.frames_per_sec > 0.0
-    {
-        summary["ipc_over_grpc"] = round2(i.frames_per_sec / g.frames_per_sec).into();
-    }
-    summary["runs"] = serde_json::to_value(&runs).context("encoding results")?;
+        },
+    )?;
     if !args.json {
         eprintln!("{}", serde_json::to_string_pretty(&summary).context("encoding results")?);
     }

@@ -3,6 +3,7 @@
 //! evaluation), the thesis's chapter-3 study and its tables, and the signal handling every role's
 //! process shares. The roles themselves live in their crates; this one only arranges them.
 
+pub mod bench;
 pub mod config;
 pub mod error;
 pub mod preset;

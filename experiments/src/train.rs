@@ -25,25 +25,7 @@ use crate::roles::{free_ports, spawn, start_env_server, stop_children, wait_for_
 use crate::signals;
 use crate::thesis::{Study, run_study};
 
-/// How the roles talk.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Transport {
-    /// iceoryx2 shared memory (this host).
-    Ipc,
-    /// gRPC over loopback.
-    Grpc,
-}
-
-impl Transport {
-    /// `ipc` or `grpc`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Transport::Ipc => "ipc",
-            Transport::Grpc => "grpc",
-        }
-    }
-}
+pub use cogmap_transport::Transport;
 
 /// How `cogmap train` runs a preset (the preset itself says what is trained).
 #[derive(Clone, Debug)]

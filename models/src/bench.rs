@@ -1,5 +1,5 @@
 //! Timings for `cogmap bench models`: every network's samples per second at its default size, and
-//! the reference net's training step, the same net and batch as `shared/bench/torch_conv_step.py`,
+//! the reference net's training step, the same net and batch as `models/bench/torch_conv_step.py`,
 //! so that cogmap's ops, candle's stock ops and PyTorch can be compared side by side.
 //!
 //! The net (batch x: 32x3x64x64, target: 32x64): conv 3->32 k3 s2 p1 + BatchNorm(32, training) + relu,

@@ -21,24 +21,7 @@ use crate::grpc::{GrpcChunkSink, GrpcServerConfig, GrpcSinkConfig, GrpcWeightPub
 use crate::ipc::{IpcChunkServer, IpcChunkSink, IpcServerConfig, IpcSinkConfig};
 use crate::{Bytes, ChunkQueue, ChunkSink, ChunkSource, TransportError, percentile};
 
-/// Which transport a measurement uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Transport {
-    /// iceoryx2 shared memory.
-    Ipc,
-    /// gRPC over loopback TCP.
-    Grpc,
-}
-
-impl Transport {
-    /// The transport's name in figures and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Transport::Ipc => "ipc",
-            Transport::Grpc => "grpc",
-        }
-    }
-}
+pub use crate::Transport;
 
 /// What the draining learner received.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

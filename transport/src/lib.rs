@@ -31,6 +31,26 @@ pub use pool::BufferPool;
 pub use prost::bytes::Bytes;
 pub use queue::ChunkQueue;
 
+/// The two ways between an actor and a learner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Transport {
+    /// iceoryx2 shared memory (this host).
+    Ipc,
+    /// gRPC over TCP (any host).
+    Grpc,
+}
+
+impl Transport {
+    /// The transport's name in figures, configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Transport::Ipc => "ipc",
+            Transport::Grpc => "grpc",
+        }
+    }
+}
+
 /// Bytes of the envelope header in the iceoryx2 wire layout (see [`ipc`]).
 pub const ENVELOPE_HEADER_LEN: usize = 48;
 

@@ -6,10 +6,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
+use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World, sample_poses};
 use cogmap_sim::nav::Action;
 use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
-use cogmap_sim::render::{Camera, Frame, Pose, Renderer};
+use cogmap_sim::render::{Camera, Frame, Renderer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Serialize, Serializer};
@@ -204,16 +204,9 @@ pub fn run_env_bench(
     }
 
     // 1. frames: RGB + depth + semantics of single views, one thread
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
     let renderers: Vec<Renderer> = worlds.iter().map(|w| Renderer::new(w.scene().clone(), camera)).collect();
-    let free: Vec<Vec<_>> = worlds.iter().map(|w| w.nav().free_states().collect()).collect();
-    let poses: Vec<(usize, Pose)> = (0..4096)
-        .map(|_| {
-            let h = rng.random_range(0..worlds.len());
-            let s = free[h][rng.random_range(0..free[h].len())];
-            (h, Pose::from(s))
-        })
-        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let poses = sample_poses(&worlds, 4096, &mut rng);
     let mut frame = Frame::new(camera.width, camera.height);
     let mut checksum = 0u64;
     progress(EnvBenchEvent::Phase { what: "frames (1 thread)", len: config.frames as u64 });

@@ -11,10 +11,10 @@
 
 use std::sync::Arc;
 
-use cogmap_sim::episode::World;
+use cogmap_sim::episode::{World, sample_poses};
 use cogmap_sim::procgen::{Split, generate_split};
-use cogmap_sim::render::{Camera, Frame, Pose, Renderer, Simd};
-use rand::{Rng, SeedableRng};
+use cogmap_sim::render::{Camera, Frame, Renderer, Simd};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 /// The poses of the workload (as many as `cogmap bench env` cycles through).
@@ -53,17 +53,10 @@ fn main() -> Result<(), String> {
         worlds.push(Arc::new(World::new(house).map_err(|e| format!("preparing house {i}: {e}"))?));
     }
     // the poses of `cogmap bench env`
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
     let renderers: Vec<Renderer> =
         worlds.iter().map(|w| Renderer::new(w.scene().clone(), camera).with_simd(simd)).collect();
-    let free: Vec<Vec<_>> = worlds.iter().map(|w| w.nav().free_states().collect()).collect();
-    let poses: Vec<(usize, Pose)> = (0..POSES)
-        .map(|_| {
-            let h = rng.random_range(0..worlds.len());
-            let s = free[h][rng.random_range(0..free[h].len())];
-            (h, Pose::from(s))
-        })
-        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let poses = sample_poses(&worlds, POSES, &mut rng);
     let mut frame = Frame::new(camera.width, camera.height);
     let (t, cpu) = (std::time::Instant::now(), cpu_secs());
     for k in 0..frames {

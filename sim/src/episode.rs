@@ -63,6 +63,21 @@ impl TargetSet {
     }
 }
 
+/// `count` poses drawn with `rng` from the free states of `worlds` (a world, then one of its free
+/// states, uniformly): the views the renderer's benchmarks render, as (world index, pose).
+pub fn sample_poses(worlds: &[Arc<World>], count: usize, rng: &mut impl Rng) -> Vec<(usize, Pose)> {
+    let free: Vec<Vec<State>> = worlds.iter().map(|w| w.nav().free_states().collect()).collect();
+    if free.iter().any(Vec::is_empty) {
+        return Vec::new();
+    }
+    (0..count)
+        .map(|_| {
+            let h = rng.random_range(0..worlds.len());
+            (h, Pose::from(free[h][rng.random_range(0..free[h].len())]))
+        })
+        .collect()
+}
+
 /// The rules of an episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -1,18 +1,15 @@
 //! `cogmap env-server` and `cogmap env-client`: serve a pool of environments over gRPC (and
 //! iceoryx2), and drive one with random actions to check and measure it.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context;
 use cogmap_env_server::EnvServerConfig;
-use cogmap_env_server::client::{EnvClient, GrpcEnvClient};
+use cogmap_env_server::client::{GrpcEnvClient, drive_random};
 use cogmap_env_server::grpc::{ServerConfig, parse_split};
 use cogmap_env_server::ipc::{IpcEnvClient, IpcServerConfig};
 use cogmap_env_server::pool::{HouseSource, ObsSpec, PoolConfig};
-use cogmap_sim::episode::EpisodeConfig;
 use cogmap_sim::procgen::Split;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
 /// Arguments of `cogmap env-server`.
 #[derive(clap::Args, Debug, Clone)]
@@ -138,71 +135,6 @@ pub struct EnvClientArgs {
     pub height: usize,
 }
 
-/// What `cogmap env-client` measured; printed as one JSON line.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct EnvClientSummary {
-    /// Environments driven.
-    pub envs: usize,
-    /// Environment steps taken (batches x environments).
-    pub steps: u64,
-    /// Episodes that ended.
-    pub episodes: u64,
-    /// Episodes that ended at a goal.
-    pub successes: u64,
-    /// Reward per step.
-    pub mean_reward: f64,
-    /// Steps whose move was blocked.
-    pub collisions: u64,
-    /// Environment steps per second, round trips included.
-    pub steps_per_sec: f64,
-    /// Views received (4 per step).
-    pub frames: u64,
-    /// Wall-clock seconds of the stepping loop.
-    pub elapsed: f64,
-}
-
-/// Drives random actions through any `EnvClient` and summarises what happened.
-pub async fn drive_random<C: EnvClient>(
-    client: &mut C,
-    houses: Vec<HouseSource>,
-    spec: ObsSpec,
-    steps: u64,
-    seed: u64,
-) -> anyhow::Result<EnvClientSummary> {
-    let envs = houses.len();
-    let first = client.create(houses, spec, EpisodeConfig::default(), seed).await.context("creating environments")?;
-    let ids: Vec<u64> = first.iter().map(|o| o.env_id).collect();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut episodes, mut successes, mut collisions, mut reward) = (0u64, 0u64, 0u64, 0f64);
-    let mut actions = vec![0u32; envs];
-    let start = Instant::now();
-    for _ in 0..steps {
-        for a in actions.iter_mut() {
-            *a = rng.random_range(0..6);
-        }
-        for obs in client.step(&ids, &actions).await.context("stepping")? {
-            episodes += u64::from(obs.done);
-            successes += u64::from(obs.success);
-            collisions += u64::from(obs.collision);
-            reward += f64::from(obs.reward);
-        }
-    }
-    let elapsed = start.elapsed().as_secs_f64();
-    client.close(&ids).await.context("closing environments")?;
-    let total = steps * envs as u64;
-    Ok(EnvClientSummary {
-        envs,
-        steps: total,
-        episodes,
-        successes,
-        mean_reward: if total > 0 { reward / total as f64 } else { 0.0 },
-        collisions,
-        steps_per_sec: if elapsed > 0.0 { total as f64 / elapsed } else { 0.0 },
-        frames: total * 4,
-        elapsed,
-    })
-}
-
 /// The houses `cogmap env-client` plays.
 fn client_houses(args: &EnvClientArgs) -> anyhow::Result<Vec<HouseSource>> {
     let n = args.envs as u64;
@@ -224,11 +156,12 @@ pub async fn run_env_client(args: EnvClientArgs) -> anyhow::Result<()> {
     let summary = match &args.ipc {
         Some(name) => {
             let mut client = IpcEnvClient::connect(name).map_err(|e| anyhow::anyhow!("--ipc {name}: {e}"))?;
-            drive_random(&mut client, houses, spec, args.steps, args.seed).await?
+            drive_random(&mut client, houses, spec, args.steps, args.seed).await.context("driving the env-server")?
         }
         None => {
-            let mut client = GrpcEnvClient::connect(&args.addr).await?;
-            drive_random(&mut client, houses, spec, args.steps, args.seed).await?
+            let mut client =
+                GrpcEnvClient::connect(&args.addr).await.with_context(|| format!("--addr {}", args.addr))?;
+            drive_random(&mut client, houses, spec, args.steps, args.seed).await.context("driving the env-server")?
         }
     };
     println!("{}", serde_json::to_string(&summary)?);

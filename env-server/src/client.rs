@@ -3,10 +3,12 @@
 //! stream. The iceoryx2 client implements the same trait.
 
 use std::future::Future;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use cogmap_proto::v1 as pb;
 use cogmap_proto::v1::env_service_client::EnvServiceClient;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::{Channel, Endpoint};
@@ -285,4 +287,70 @@ impl EnvClient for GrpcEnvClient {
     async fn info(&mut self) -> Result<ServiceInfo, ClientError> {
         Ok(self.rpc.info(pb::InfoRequest {}).await?.into_inner().into())
     }
+}
+
+/// What [`drive_random`] measured (`cogmap env-client`'s JSON line).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EnvClientSummary {
+    /// Environments driven.
+    pub envs: usize,
+    /// Environment steps taken (batches x environments).
+    pub steps: u64,
+    /// Episodes that ended.
+    pub episodes: u64,
+    /// Episodes that ended at a goal.
+    pub successes: u64,
+    /// Reward per step.
+    pub mean_reward: f64,
+    /// Steps whose move was blocked.
+    pub collisions: u64,
+    /// Environment steps per second, round trips included.
+    pub steps_per_sec: f64,
+    /// Views received (4 per step).
+    pub frames: u64,
+    /// Wall-clock seconds of the stepping loop.
+    pub elapsed: f64,
+}
+
+/// Creates one environment per house through `client`, steps them all `steps` times with
+/// uniformly random actions drawn from `seed`, closes them and summarises what happened.
+pub async fn drive_random<C: EnvClient>(
+    client: &mut C,
+    houses: Vec<HouseSource>,
+    spec: ObsSpec,
+    steps: u64,
+    seed: u64,
+) -> Result<EnvClientSummary, ClientError> {
+    let envs = houses.len();
+    let first = client.create(houses, spec, EpisodeConfig::default(), seed).await?;
+    let ids: Vec<u64> = first.iter().map(|o| o.env_id).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut episodes, mut successes, mut collisions, mut reward) = (0u64, 0u64, 0u64, 0f64);
+    let mut actions = vec![0u32; envs];
+    let start = Instant::now();
+    for _ in 0..steps {
+        for a in actions.iter_mut() {
+            *a = rng.random_range(0..6);
+        }
+        for obs in client.step(&ids, &actions).await? {
+            episodes += u64::from(obs.done);
+            successes += u64::from(obs.success);
+            collisions += u64::from(obs.collision);
+            reward += f64::from(obs.reward);
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    client.close(&ids).await?;
+    let total = steps * envs as u64;
+    Ok(EnvClientSummary {
+        envs,
+        steps: total,
+        episodes,
+        successes,
+        mean_reward: if total > 0 { reward / total as f64 } else { 0.0 },
+        collisions,
+        steps_per_sec: if elapsed > 0.0 { total as f64 / elapsed } else { 0.0 },
+        frames: total * 4,
+        elapsed,
+    })
 }

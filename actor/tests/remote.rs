@@ -120,8 +120,7 @@ struct IpcServer {
 
 impl IpcServer {
     fn start() -> IpcServer {
-        static N: AtomicU64 = AtomicU64::new(0);
-        let name = format!("cogmap-actor-test-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed));
+        let name = cogmap_shm::ipc::unique_name("cogmap-actor-test");
         let mut s = IpcServer { name, shutdown: Arc::new(AtomicBool::new(false)), thread: None };
         s.restart();
         s

@@ -124,31 +124,13 @@ fn apply(table: &mut toml::Table, set: &Set) -> Result<()> {
 
 /// Reads `table` as a `T`, naming the key of the first problem.
 fn from_table<T: DeserializeOwned>(table: toml::Table) -> Result<T> {
-    let text = toml::to_string(&table).context("re-encoding the config")?;
-    let de = toml::Deserializer::parse(&text).context("parsing the config")?;
-    serde_path_to_error::deserialize(de).map_err(|e| ExperimentError::Config {
+    serde_path_to_error::deserialize(table).map_err(|e| ExperimentError::Config {
         key: match e.path().to_string() {
             p if p == "." => "(top level)".to_string(),
             p => p,
         },
-        message: first_line(&e.inner().to_string()),
+        message: e.inner().to_string().trim().to_string(),
     })
-}
-
-/// toml's messages quote the offending line of the re-encoded text; the key says where it is, so
-/// only the message's own words are kept.
-fn first_line(message: &str) -> String {
-    let words: Vec<&str> = message
-        .lines()
-        .map(str::trim)
-        .filter(|l| {
-            !l.is_empty()
-                && !l.starts_with('|')
-                && !l.starts_with("TOML parse error")
-                && !l.split_once('|').is_some_and(|(n, _)| n.trim().chars().all(|c| c.is_ascii_digit()))
-        })
-        .collect();
-    if words.is_empty() { message.trim().to_string() } else { words.join("; ") }
 }
 
 /// Reads the TOML file `path` as a table.

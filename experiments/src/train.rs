@@ -137,7 +137,7 @@ pub fn train_once(
     let exe = &opts.exe;
     let run_name = format!("cogmap-train-{}", std::process::id());
     let [learner_port, env_port] = free_ports()?;
-    let link = match opts.transport {
+    let learner_flags = match opts.transport {
         Transport::Ipc => vec!["--ipc".to_string(), run_name.clone()],
         Transport::Grpc => vec!["--grpc".to_string(), format!("127.0.0.1:{learner_port}")],
     };
@@ -159,7 +159,7 @@ pub fn train_once(
         (vec![child], flags)
     };
     let mut learner_args = vec!["learner".to_string()];
-    learner_args.extend(link.clone());
+    learner_args.extend(learner_flags.iter().cloned());
     learner_args.extend(config_flags.iter().cloned());
     learner_args.extend([
         "--out".into(),
@@ -189,7 +189,7 @@ pub fn train_once(
     let mut children = Vec::new();
     for id in 0..actors {
         let mut a = vec!["actor".to_string()];
-        a.extend(link.clone());
+        a.extend(learner_flags.iter().cloned());
         a.extend(config_flags.iter().cloned());
         a.extend(["--id".into(), id.to_string(), "--seed".into(), opts.seed.to_string(), "--exit-on-stdin-eof".into()]);
         a.extend(env_flags.iter().cloned());

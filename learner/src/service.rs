@@ -320,13 +320,11 @@ pub fn serve(cfg: &ServeConfig, stop: &AtomicBool) -> Result<ServeReport, Servic
         learner.set_vtrace(cfg.vtrace)?;
     }
     let prometheus = cfg.metrics_addr.as_deref().map(PrometheusServer::bind).transpose()?;
-    if let Some(paths) = cfg.eval.as_ref().and_then(|e| e.evaluator.eval.predicted.as_ref()) {
+    if let Some(eval) = &cfg.eval
+        && let Some(paths) = &eval.evaluator.eval.predicted
+    {
         // Checked here so that a bad file stops the start, not the background evaluation later.
-        Predictor::load(
-            paths,
-            &learner.config().policy,
-            &cfg.eval.as_ref().map(|e| e.evaluator.eval.obs).unwrap_or_default(),
-        )?;
+        Predictor::load(paths, &learner.config().policy, &eval.evaluator.eval.obs)?;
     }
     let mut evaluator = match &cfg.eval {
         Some(e) if e.every_secs > 0.0 => {

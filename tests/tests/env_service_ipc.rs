@@ -8,7 +8,7 @@
 
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -22,8 +22,7 @@ const PATIENCE: Duration = Duration::from_secs(60);
 const CHILD_ENV: &str = "COGMAP_IPC_TEST_CHILD_SERVICE";
 
 fn unique_name() -> String {
-    static COUNTER: AtomicU32 = AtomicU32::new(0);
-    format!("cogmap-test-ipc-{}-{}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
+    cogmap_shm::ipc::unique_name("cogmap-test-ipc")
 }
 
 fn small_spec() -> ObsSpec {

@@ -21,8 +21,7 @@ use cogmap_transport::{
 const DEADLINE: Duration = Duration::from_secs(30);
 
 fn unique(name: &str) -> String {
-    static N: AtomicU64 = AtomicU64::new(0);
-    format!("cogmap-transport-test-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+    cogmap_shm::ipc::unique_name(&format!("cogmap-transport-test-{name}"))
 }
 
 fn wait_until(what: &str, mut f: impl FnMut() -> bool) {

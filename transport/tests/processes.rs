@@ -4,7 +4,6 @@
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use cogmap_transport::bench::payload;
@@ -15,8 +14,7 @@ const DEADLINE: Duration = Duration::from_secs(30);
 const CHILD_VAR: &str = "COGMAP_TRANSPORT_CHILD";
 
 fn unique(name: &str) -> String {
-    static N: AtomicU64 = AtomicU64::new(0);
-    format!("cogmap-transport-ptest-{}-{name}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+    cogmap_shm::ipc::unique_name(&format!("cogmap-transport-ptest-{name}"))
 }
 
 fn chunk_payload(actor: u64, seq: u64) -> Vec<u8> {

@@ -20,7 +20,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::pool::{DEFAULT_MAP_EXTENT, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
 use cogmap_sim::category::{Category, class_name, num_classes};
-use cogmap_sim::episode::{EpisodeConfig, GoalKind, TargetSet};
+use cogmap_sim::episode::{EpisodeConfig, GoalKind, Shaping, TargetSet};
 use cogmap_sim::nav::State;
 use cogmap_sim::procgen::Split;
 
@@ -182,6 +182,15 @@ pub fn episode_from_proto(spec: Option<&pb::EpisodeSpec>) -> Result<EpisodeConfi
         return Err(PoolError::InvalidArgument(format!("success_reward {} must be finite", s.success_reward)));
     }
     config.success_reward = s.success_reward;
+    if let Some(sh) = &s.shaping {
+        if !(sh.distance.is_finite() && sh.step_penalty.is_finite()) {
+            return Err(PoolError::InvalidArgument(format!(
+                "shaping distance {} and step_penalty {} must be finite",
+                sh.distance, sh.step_penalty
+            )));
+        }
+        config.shaping = Some(Shaping { distance: sh.distance, step_penalty: sh.step_penalty });
+    }
     config.goal = if s.objectnav_goal { GoalKind::ObjectNav } else { GoalKind::BestViews };
     let categories = |names: &[String]| -> Result<Vec<Category>, PoolError> {
         names
@@ -212,6 +221,7 @@ pub fn episode_to_proto(config: &EpisodeConfig) -> pb::EpisodeSpec {
         reward_scale: config.reward_scale.unwrap_or(0.0),
         objectnav_goal: matches!(config.goal, GoalKind::ObjectNav),
         success_reward: config.success_reward,
+        shaping: config.shaping.map(|s| pb::RewardShaping { distance: s.distance, step_penalty: s.step_penalty }),
         targets: match &config.targets {
             TargetSet::Only(v) => names(v),
             _ => Vec::new(),
@@ -579,4 +589,29 @@ pub async fn serve_grpc(
         .await;
     reaper.abort();
     result.map_err(ServiceError::from)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn episode_configs_survive_the_proto() {
+        let configs = [
+            EpisodeConfig::default(),
+            EpisodeConfig {
+                max_steps: 300,
+                min_distance: 7,
+                reward_scale: Some(0.5),
+                success_reward: 2.5,
+                goal: GoalKind::ObjectNav,
+                targets: TargetSet::Except(vec![cogmap_sim::category::Category::Bed]),
+                shaping: Some(Shaping { distance: 0.2, step_penalty: 0.01 }),
+            },
+        ];
+        for c in configs {
+            assert_eq!(episode_from_proto(Some(&episode_to_proto(&c))).unwrap(), c);
+        }
+    }
 }

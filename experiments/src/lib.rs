@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod curve;
 pub mod error;
 pub mod preset;
 pub mod progress;

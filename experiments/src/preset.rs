@@ -193,6 +193,11 @@ impl Preset {
         if !self.episode.success_reward.is_finite() {
             return bad("episode.success_reward", "must be a finite number");
         }
+        if let Some(sh) = &self.episode.shaping
+            && !(sh.distance.is_finite() && sh.step_penalty.is_finite())
+        {
+            return bad("episode.shaping", "distance and step_penalty must be finite numbers");
+        }
         if self.evals.is_empty() {
             return bad("evals", "needs at least one evaluation group");
         }

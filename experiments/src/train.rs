@@ -5,13 +5,12 @@
 //! evaluates the trained and the random policy and writes `DIR/summary.json` and a learning-curve
 //! PNG. The resolved preset goes to `DIR/config.toml` first, and every process reads it there.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use cogmap_learner::{CheckpointDir, MetricsSnapshot};
+use cogmap_learner::CheckpointDir;
 use cogmap_rollout::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
 use cogmap_rollout::predicted::{Predictor, PredictorPaths};
 use cogmap_sim::episode::TargetSet;
@@ -269,79 +268,8 @@ pub fn train_once(
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = out.join("summary.json");
     cogmap_fs::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
-    if let Err(e) = write_learning_curve(out) {
+    if let Err(e) = crate::curve::write_learning_curve(out) {
         tracing::warn!("no learning curve: {e:#}");
     }
     Ok(Some(summary))
-}
-
-/// Draws `DIR/learning_curve.png` from `DIR/metrics.jsonl`: the loss per metrics window above,
-/// the training success rate per window below (x: the window's index; its name gives the frames).
-fn write_learning_curve(dir: &Path) -> Result<()> {
-    use cogmap_pretrain::trainer::{History, ValPoint};
-    let file = std::fs::File::open(dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
-    let mut history = History::default();
-    let mut frames = 0;
-    for line in std::io::BufReader::new(file).lines() {
-        let line = line.context("reading metrics.jsonl")?;
-        let Ok(s) = serde_json::from_str::<MetricsSnapshot>(&line) else { continue };
-        let Some(loss) = s.loss_total else { continue };
-        history.loss.push(loss as f32);
-        frames = frames.max(s.frames);
-        if let Some(rate) = s.success_rate {
-            let metrics = [("training_success_rate".to_string(), rate)].into_iter().collect();
-            history.val.push(ValPoint { step: history.loss.len() as u64, metrics });
-        }
-    }
-    let x_label = format!("metrics window ({:.2} M frames in all)", frames as f64 / 1e6);
-    cogmap_pretrain::curve::write_curve(
-        &history,
-        "training_success_rate",
-        &x_label,
-        &dir.join("learning_curve.png"),
-        &dir.join("learning_curve.json"),
-    )
-    .context("drawing the learning curve")?;
-    Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    #![allow(clippy::unwrap_used)]
-    use super::*;
-
-    #[test]
-    fn the_learning_curve_is_drawn_from_the_metrics_and_names_its_frames() {
-        let dir = tempfile::tempdir().unwrap();
-        let template: serde_json::Value = serde_json::from_str(r#"{"elapsed_secs":0.0,"version":0,"updates":0,"frames":0,"episodes":0,"frames_per_sec":2000.0,"updates_per_sec":6.0,"lag_min":1.0,"lag_mean":1.0,"lag_max":1.0,"episode_return":0.5,"episode_length":150.0,"success_rate":0.0,"loss_total":0.0,"loss_value":1.0,"loss_policy":0.1,"entropy":1.7,"grad_norm":9.0,"lr":0.0007,"mean_rho":1.0,"queue_depth":4,"connected_actors":1,"dropped_stale":0,"refused_invalid":0,"duplicates":0,"undecodable":0,"eval_update":null,"eval_success_within_ms":null,"eval_spl":null,"eval_average_length":null,"eval_episodes":null}"#).unwrap();
-        let mut lines = String::new();
-        for k in 1..=40u32 {
-            let mut line = template.clone();
-            for (field, value) in [
-                ("elapsed_secs", serde_json::json!(k)),
-                ("version", k.into()),
-                ("updates", k.into()),
-                ("episodes", k.into()),
-                ("frames", (k * 64_000).into()),
-                ("success_rate", (f64::from(k) / 80.0).into()),
-                ("loss_total", (10.0 / f64::from(k) - 1.0).into()),
-            ] {
-                line[field] = value;
-            }
-            // every line is a snapshot the learner could have written
-            assert!(serde_json::from_value::<MetricsSnapshot>(line.clone()).is_ok());
-            lines.push_str(&line.to_string());
-            lines.push('\n');
-        }
-        lines.push_str("not json: skipped\n");
-        std::fs::write(dir.path().join("metrics.jsonl"), lines).unwrap();
-        write_learning_curve(dir.path()).unwrap();
-        let json: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(dir.path().join("learning_curve.json")).unwrap()).unwrap();
-        assert_eq!(json["metric"], "training_success_rate");
-        assert_eq!(json["x_label"], "metrics window (2.56 M frames in all)");
-        assert_eq!((json["val"].as_array().unwrap().len(), json["val"][39][1].as_f64()), (40, Some(0.5)));
-        let img = image::open(dir.path().join("learning_curve.png")).unwrap().to_rgb8();
-        assert!(img.width() > 0 && img.height() > 0);
-    }
 }

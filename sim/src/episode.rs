@@ -97,6 +97,43 @@ pub struct EpisodeConfig {
     pub goal: GoalKind,
     /// The categories each episode draws its target from, uniformly.
     pub targets: TargetSet,
+    /// A dense shaping term added to every step's reward (none in the thesis).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shaping: Option<Shaping>,
+}
+
+/// Habitat ObjectNav's dense reward (Batra et al. 2020): `distance * (d_{t-1} - d_t) - step_penalty`,
+/// with `d` the oracle distance (in actions) to the nearest goal state. The distance term is
+/// potential-based (Ng et al. 1999), so it leaves the optimal policies as they were; the step
+/// penalty favours short paths. Pair it with `success_reward` for Habitat's success bonus.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shaping {
+    /// Reward per action of oracle distance gained (lost, when negative progress).
+    pub distance: f32,
+    /// Subtracted from every step's reward.
+    pub step_penalty: f32,
+}
+
+impl Default for Shaping {
+    fn default() -> Self {
+        Shaping { distance: 0.1, step_penalty: 0.01 }
+    }
+}
+
+impl Shaping {
+    /// The shaping reward of a step from oracle distance `before` to `after`.
+    pub fn reward(&self, before: u32, after: u32) -> f32 {
+        self.distance * (before as f32 - after as f32) - self.step_penalty
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.distance.is_finite() && self.step_penalty.is_finite() {
+            Ok(())
+        } else {
+            Err(format!("shaping {self:?} must be finite"))
+        }
+    }
 }
 
 impl Default for EpisodeConfig {
@@ -108,6 +145,7 @@ impl Default for EpisodeConfig {
             success_reward: 0.0,
             goal: GoalKind::BestViews,
             targets: TargetSet::Any,
+            shaping: None,
         }
     }
 }
@@ -397,7 +435,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// The outcome of one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepResult {
-    /// The reward of eq. 3.5 (plus `success_reward` on success).
+    /// The reward of eq. 3.5 (plus `success_reward` on success, plus the [`Shaping`] term).
     pub reward: f32,
     /// Whether the episode has ended.
     pub done: bool,
@@ -459,6 +497,9 @@ impl Env {
         }
         if !config.success_reward.is_finite() {
             return Err(EnvError::Config(format!("success_reward {} must be finite", config.success_reward)));
+        }
+        if let Some(shaping) = &config.shaping {
+            shaping.validate().map_err(EnvError::Config)?;
         }
         if let TargetSet::Only(only) = &config.targets {
             if only.is_empty() {
@@ -573,12 +614,17 @@ impl Env {
         if self.done {
             return StepResult { reward: 0.0, done: true, success: self.success, collision: false };
         }
+        let before = self.goals.oracle.distance(self.state);
         let (next, collision) = self.world.nav.step(self.state, action);
         self.state = next;
         self.steps += 1;
         self.pixels = self.count(next);
         let mut reward = self.reward.reward(self.pixels);
-        if self.goals.oracle.distance(next) == Some(0) {
+        let after = self.goals.oracle.distance(next);
+        if let (Some(shaping), Some(b)) = (&self.config.shaping, before) {
+            reward += shaping.reward(b, after.unwrap_or(b));
+        }
+        if after == Some(0) {
             self.done = true;
             self.success = true;
             reward += self.config.success_reward;
@@ -851,6 +897,44 @@ mod tests {
                 env.reset().unwrap();
             }
         }
+    }
+
+    /// The shaping term adds `distance` per oracle step gained, minus the step penalty, to the
+    /// thesis's reward: the oracle's actions earn the gain on every step, and the same episode
+    /// without shaping differs by exactly that term.
+    #[test]
+    fn shaping_pays_for_oracle_progress_and_charges_every_step() {
+        let (world, camera) = synthetic_world(true);
+        let shaping = Shaping { distance: 0.25, step_penalty: 0.01 };
+        let plain_cfg = EpisodeConfig { min_distance: 8, success_reward: 1.0, ..EpisodeConfig::default() };
+        let shaped_cfg = EpisodeConfig { shaping: Some(shaping), ..plain_cfg.clone() };
+        let mut plain = Env::new(world.clone(), camera, plain_cfg, 9).unwrap();
+        let mut shaped = Env::new(world.clone(), camera, shaped_cfg, 9).unwrap();
+        assert_eq!(plain.state(), shaped.state());
+        let mut steps = 0;
+        while !shaped.done() {
+            let d = shaped.min_steps();
+            let a = shaped.optimal_actions()[0];
+            let (p, s) = (plain.step(a), shaped.step(a));
+            assert_eq!(shaped.min_steps(), d - 1);
+            assert!((s.reward - p.reward - (0.25 - 0.01)).abs() < 1e-6, "{s:?} vs {p:?}");
+            steps += 1;
+        }
+        assert!(shaped.stats().success && steps >= 8);
+        // a blocked or sideways step gains nothing and pays the penalty; moving away costs
+        shaped.reset().unwrap();
+        plain.reset().unwrap();
+        for a in Action::ALL {
+            let d = shaped.min_steps();
+            let (p, s) = (plain.step(a), shaped.step(a));
+            let gained = d as f32 - shaped.min_steps() as f32;
+            assert!((s.reward - p.reward - (0.25 * gained - 0.01)).abs() < 1e-6);
+        }
+        let bad = EpisodeConfig {
+            shaping: Some(Shaping { distance: f32::NAN, step_penalty: 0.0 }),
+            ..EpisodeConfig::default()
+        };
+        assert!(matches!(Env::new(world, camera, bad, 0), Err(EnvError::Config(_))));
     }
 
     #[test]

@@ -263,6 +263,13 @@ async fn bad_inputs_get_clear_statuses_and_change_nothing() {
     let status = raw.create_envs(with_episode(both)).await.unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
     assert!(status.message().contains("not both"), "{}", status.message());
+    let nan_shaping = pb::EpisodeSpec {
+        shaping: Some(pb::RewardShaping { distance: f32::NAN, step_penalty: 0.01 }),
+        ..Default::default()
+    };
+    let status = raw.create_envs(with_episode(nan_shaping)).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().contains("shaping"), "{}", status.message());
     let status = raw.step(pb::StepRequest { env_ids: vec![unknown], actions: vec![0] }).await.unwrap_err();
     assert_eq!(status.code(), Code::NotFound);
 

@@ -30,7 +30,7 @@ use crate::optim::OptimizerState;
 
 pub use mapper::{Mapper, MapperConfig, ViewFusion};
 pub use planner::{FuserKind, Planner, PlannerConfig, PlannerHead, PlannerInput, PlannerOutput, ValueIteration};
-pub use policy::{Policy, PolicyConfig, PolicyInput, PolicyOutput, PolicyVariant};
+pub use policy::{Core, GruCell, Policy, PolicyConfig, PolicyInput, PolicyOutput, PolicyVariant, PrevInputs};
 pub use segmenter::{Segmenter, SegmenterConfig};
 
 /// The 6 discrete actions of the thesis (move forward/backward, rotate left/right, shift left/right).
@@ -123,9 +123,12 @@ impl<N: Network> Model<N> {
     }
 
     /// Loads the weights of `path` into this network; refuses (changing nothing) a checkpoint of
-    /// another kind, another configuration or other shapes.
+    /// another kind, another configuration or other shapes. A file written before a configuration
+    /// field was added loads if its configuration reads as this one ([`expected_config`]).
     pub fn load(&self, path: &Path) -> Result<Meta, NetError> {
-        Ok(checkpoint::load_into(path, N::KIND, &self.config_json()?, &self.varmap)?)
+        let file = checkpoint::read_meta(path)?;
+        let expected = expected_config::<N::Config>(&self.config_json()?, &file.config);
+        Ok(checkpoint::load_into(path, N::KIND, &expected, &self.varmap)?)
     }
 
     /// Builds the network from the configuration stored in `path` and loads its weights.
@@ -144,6 +147,18 @@ impl<N: Network> Model<N> {
         let meta = model.load(path)?;
         Ok((model, meta))
     }
+}
+
+/// The configuration to check a checkpoint's `file` configuration against, given the network's
+/// own (`ours`): the file's own JSON if it deserialises to the same configuration (an older file
+/// without the fields added since, which take their serde defaults), `ours` otherwise (so that
+/// the refusal names the first difference).
+pub fn expected_config<C: Serialize + DeserializeOwned>(
+    ours: &serde_json::Value,
+    file: &serde_json::Value,
+) -> serde_json::Value {
+    let read = serde_json::from_value::<C>(file.clone()).ok().and_then(|c| serde_json::to_value(c).ok());
+    if read.as_ref() == Some(ours) { file.clone() } else { ours.clone() }
 }
 
 /// Overwrites the variables of `varmap`, in name order, from one ChaCha8 stream seeded with `seed`:

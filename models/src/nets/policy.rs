@@ -10,10 +10,16 @@
 //! - [`PolicyVariant::Gaple`] (after GAPLE): the semantic segmentation (`seg_classes` x H x W,
 //!   one-hot or probabilities) and depth (1 x H x W).
 //!
+//! Between the fully connected layer and the heads sits the policy's core ([`Core`]): nothing (the
+//! thesis's memoryless policy) or a GRU whose state carries over the steps of an episode. The
+//! core's input is the fully connected layer's output, optionally with the previous action
+//! (one-hot, all zeros at an episode's first step) and the previous reward appended
+//! ([`PolicyConfig::prev_action`], [`PolicyConfig::prev_reward`]).
+//!
 //! There is no batch norm: the actor runs it on single observations and A3C updates on small,
 //! correlated batches.
 
-use candle_core::{Result, Tensor, bail};
+use candle_core::{DType, Result, Tensor, bail};
 use candle_nn::{Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -30,6 +36,20 @@ pub enum PolicyVariant {
     Aop,
     /// GAPLE-style: semantic segmentation + depth.
     Gaple,
+}
+
+/// What sits between the shared fully connected layer and the heads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Core {
+    /// Nothing: the heads read the fully connected layer (a memoryless policy).
+    #[default]
+    Feedforward,
+    /// A GRU of `hidden` units ([`GruCell`]); the heads read its state.
+    Gru {
+        /// Units of the recurrent state.
+        hidden: usize,
+    },
 }
 
 /// Sizes of the [`Policy`].
@@ -53,6 +73,15 @@ pub struct PolicyConfig {
     pub hidden: usize,
     /// Actions (logits) of the policy head.
     pub num_actions: usize,
+    /// The core after the fully connected layer (absent in older configs: feedforward).
+    #[serde(default)]
+    pub core: Core,
+    /// Whether the core also sees the previous action, one-hot (all zeros at an episode's start).
+    #[serde(default)]
+    pub prev_action: bool,
+    /// Whether the core also sees the previous reward (0 at an episode's start).
+    #[serde(default)]
+    pub prev_reward: bool,
 }
 
 impl Default for PolicyConfig {
@@ -66,6 +95,9 @@ impl Default for PolicyConfig {
             tower_channels: vec![16, 32, 32],
             hidden: 256,
             num_actions: NUM_ACTIONS,
+            core: Core::Feedforward,
+            prev_action: false,
+            prev_reward: false,
         }
     }
 }
@@ -95,6 +127,9 @@ impl PolicyConfig {
             tower_channels: vec![8, 8],
             hidden: 32,
             num_actions: NUM_ACTIONS,
+            core: Core::Feedforward,
+            prev_action: false,
+            prev_reward: false,
         }
     }
 
@@ -107,10 +142,32 @@ impl PolicyConfig {
         }
     }
 
+    /// Values of the recurrent state per environment (0 for a feedforward core).
+    pub fn state_size(&self) -> usize {
+        match self.core {
+            Core::Feedforward => 0,
+            Core::Gru { hidden } => hidden,
+        }
+    }
+
+    /// Whether the policy needs anything besides the current observation (a recurrent state or
+    /// the previous action or reward).
+    pub fn has_memory(&self) -> bool {
+        self.state_size() > 0 || self.prev_action || self.prev_reward
+    }
+
+    /// Width of the core's input: the fully connected layer plus the previous action and reward.
+    fn core_input(&self) -> usize {
+        self.hidden + if self.prev_action { self.num_actions } else { 0 } + usize::from(self.prev_reward)
+    }
+
     fn validate(&self) -> Result<()> {
         let n = self.tower_channels.len();
         if n == 0 || self.tower_channels.contains(&0) || self.hidden == 0 || self.num_actions == 0 {
             bail!("policy: tower channels, hidden and num_actions must be positive");
+        }
+        if self.core == (Core::Gru { hidden: 0 }) {
+            bail!("policy: a GRU core needs at least one hidden unit");
         }
         for (name, c, s) in self.inputs() {
             if c == 0 || s == 0 || !s.is_multiple_of(1 << n) {
@@ -166,6 +223,17 @@ impl PolicyInput {
     }
 }
 
+/// What a step sees besides its observation, one entry per row of the batch. Only the inputs the
+/// configuration uses are read ([`PolicyConfig::prev_action`], [`PolicyConfig::prev_reward`]);
+/// the others may be empty.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PrevInputs<'a> {
+    /// The action taken before this step, `None` at an episode's first step.
+    pub actions: &'a [Option<u32>],
+    /// The reward received before this step (0 at an episode's first step).
+    pub rewards: &'a [f32],
+}
+
 /// The policy's outputs.
 #[derive(Clone, Debug)]
 pub struct PolicyOutput {
@@ -175,12 +243,53 @@ pub struct PolicyOutput {
     pub value: Tensor,
 }
 
+/// A GRU cell (Cho et al. 2014, PyTorch's gate layout) over input `x` and state `h`:
+///
+/// `r = sigmoid(W_ir x + b_ir + W_hr h + b_hr)`, `z = sigmoid(W_iz x + b_iz + W_hz h + b_hz)`,
+/// `n = tanh(W_in x + b_in + r * (W_hn h + b_hn))`, `h' = (1 - z) * n + z * h`.
+///
+/// The three input and the three state projections are one linear layer each (`ih`, `hh`, their
+/// rows in the order r, z, n), so their variables follow the `.weight` / `.bias` names that
+/// [`super::init_weights`] initialises (Kaiming-uniform weights, zero biases).
+#[derive(Clone, Debug)]
+pub struct GruCell {
+    ih: Linear,
+    hh: Linear,
+    hidden: usize,
+}
+
+impl GruCell {
+    /// A cell of `hidden` units over inputs of width `input`.
+    pub fn new(vb: VarBuilder, input: usize, hidden: usize) -> Result<Self> {
+        let ih = candle_nn::linear(input, 3 * hidden, vb.pp("ih"))?;
+        let hh = candle_nn::linear(hidden, 3 * hidden, vb.pp("hh"))?;
+        Ok(Self { ih, hh, hidden })
+    }
+
+    /// The input projections `W_i x + b_i` (N, 3 * hidden) of many rows at once.
+    pub fn project(&self, x: &Tensor) -> Result<Tensor> {
+        self.ih.forward(x)
+    }
+
+    /// The next state from the projected input `gi` (B, 3 * hidden) and the state `h` (B, hidden).
+    pub fn step(&self, gi: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let k = self.hidden;
+        let gh = self.hh.forward(h)?;
+        let gate = |i: usize| -> Result<Tensor> { gi.narrow(1, i * k, k)? + gh.narrow(1, i * k, k)? };
+        let r = candle_nn::ops::sigmoid(&gate(0)?)?;
+        let z = candle_nn::ops::sigmoid(&gate(1)?)?;
+        let n = (gi.narrow(1, 2 * k, k)? + (r * gh.narrow(1, 2 * k, k)?)?)?.tanh()?;
+        &n + (z * (h - &n)?)?
+    }
+}
+
 /// The actor-critic network.
 #[derive(Clone, Debug)]
 pub struct Policy {
     cfg: PolicyConfig,
     towers: Vec<Vec<Conv2d>>,
     fc: Linear,
+    core: Option<GruCell>,
     actor: Linear,
     critic: Linear,
 }
@@ -203,13 +312,144 @@ impl Policy {
             towers.push(layers);
         }
         let fc = candle_nn::linear(flat, cfg.hidden, vb.pp("fc"))?;
-        let actor = candle_nn::linear(cfg.hidden, cfg.num_actions, vb.pp("actor"))?;
-        let critic = candle_nn::linear(cfg.hidden, 1, vb.pp("critic"))?;
-        Ok(Self { cfg: cfg.clone(), towers, fc, actor, critic })
+        let (core, heads_in) = match cfg.core {
+            Core::Feedforward => (None, cfg.core_input()),
+            Core::Gru { hidden } => (Some(GruCell::new(vb.pp("core"), cfg.core_input(), hidden)?), hidden),
+        };
+        let actor = candle_nn::linear(heads_in, cfg.num_actions, vb.pp("actor"))?;
+        let critic = candle_nn::linear(heads_in, 1, vb.pp("critic"))?;
+        Ok(Self { cfg: cfg.clone(), towers, fc, core, actor, critic })
     }
 
-    /// Logits and values of a batch of observations (refuses another variant's input or shapes).
+    /// Logits and values of a batch of observations, each at its episode's first step (a zero
+    /// state, no previous action or reward); for a feedforward policy without previous inputs,
+    /// simply its outputs. Refuses another variant's input or shapes.
     pub fn forward(&self, input: &PolicyInput) -> Result<PolicyOutput> {
+        let feats = self.features(input)?;
+        let b = feats.dim(0)?;
+        let starts = vec![None; b];
+        let rewards = vec![0f32; b];
+        let prev = PrevInputs { actions: &starts, rewards: &rewards };
+        let h = self.initial_state(b)?;
+        Ok(self.step_from(feats, &prev, &h)?.0)
+    }
+
+    /// The zero state (B, [`PolicyConfig::state_size`]) every episode starts from.
+    pub fn initial_state(&self, batch: usize) -> Result<Tensor> {
+        Tensor::zeros((batch, self.cfg.state_size()), DType::F32, self.fc.weight().device())
+    }
+
+    /// One step of a batch of environments: outputs and the next state (B, H) from the
+    /// observations, what came before them (`prev`, one entry per row) and the state `h` (B, H)
+    /// (H = 0 for a feedforward core; the state then passes through).
+    pub fn forward_step(
+        &self,
+        input: &PolicyInput,
+        prev: &PrevInputs<'_>,
+        h: &Tensor,
+    ) -> Result<(PolicyOutput, Tensor)> {
+        self.step_from(self.features(input)?, prev, h)
+    }
+
+    fn step_from(&self, feats: Tensor, prev: &PrevInputs<'_>, h: &Tensor) -> Result<(PolicyOutput, Tensor)> {
+        self.check_state(h, feats.dim(0)?)?;
+        let x = self.with_prev(feats, prev)?;
+        match &self.core {
+            None => Ok((self.heads(&x)?, h.clone())),
+            Some(gru) => {
+                let next = gru.step(&gru.project(&x)?, h)?;
+                Ok((self.heads(&next)?, next))
+            }
+        }
+    }
+
+    /// The outputs of `steps` consecutive steps of B environments, rows time-major (row
+    /// `t * B + e` is step `t` of environment `e`), from the initial states `h0` (B, H):
+    /// `h_t = core(x_t, h_{t-1} * (1 - start_t))`, so the state is zeroed where `starts` (one flag
+    /// per row) says an episode begins. Gradients flow through every step of the sequence
+    /// (truncated back-propagation over it); `h0` is a constant. Also returns the state after the
+    /// last step.
+    pub fn forward_seq(
+        &self,
+        input: &PolicyInput,
+        steps: usize,
+        prev: &PrevInputs<'_>,
+        starts: &[bool],
+        h0: &Tensor,
+    ) -> Result<(PolicyOutput, Tensor)> {
+        let feats = self.features(input)?;
+        let rows = feats.dim(0)?;
+        if steps == 0 || !rows.is_multiple_of(steps) || starts.len() != rows {
+            bail!("policy: {rows} rows and {} start flags for {steps} steps", starts.len());
+        }
+        let b = rows / steps;
+        self.check_state(h0, b)?;
+        let x = self.with_prev(feats, prev)?;
+        let Some(gru) = &self.core else { return Ok((self.heads(&x)?, h0.clone())) };
+        let gi = gru.project(&x)?;
+        let mut h = h0.detach();
+        let mut states = Vec::with_capacity(steps);
+        for t in 0..steps {
+            let flags = &starts[t * b..(t + 1) * b];
+            if flags.iter().any(|s| *s) {
+                let keep: Vec<f32> = flags.iter().map(|&s| f32::from(u8::from(!s))).collect();
+                h = h.broadcast_mul(&Tensor::from_vec(keep, (b, 1), h.device())?)?;
+            }
+            h = gru.step(&gi.narrow(0, t * b, b)?, &h)?;
+            states.push(h.clone());
+        }
+        Ok((self.heads(&Tensor::cat(&states, 0)?)?, h))
+    }
+
+    fn check_state(&self, h: &Tensor, batch: usize) -> Result<()> {
+        let want = [batch, self.cfg.state_size()];
+        if h.dims() != want {
+            bail!("policy: state {:?}, expected {want:?}", h.dims());
+        }
+        Ok(())
+    }
+
+    /// The fully connected layer's output with the previous action and reward appended (as the
+    /// configuration asks).
+    fn with_prev(&self, feats: Tensor, prev: &PrevInputs<'_>) -> Result<Tensor> {
+        if !self.cfg.prev_action && !self.cfg.prev_reward {
+            return Ok(feats);
+        }
+        let rows = feats.dim(0)?;
+        let dev = feats.device().clone();
+        let mut parts = vec![feats];
+        if self.cfg.prev_action {
+            if prev.actions.len() != rows {
+                bail!("policy: {} previous actions for {rows} rows", prev.actions.len());
+            }
+            let a = self.cfg.num_actions;
+            let mut v = vec![0f32; rows * a];
+            for (i, p) in prev.actions.iter().enumerate() {
+                if let Some(p) = *p {
+                    let p = p as usize;
+                    if p >= a {
+                        bail!("policy: previous action {p} out of range for {a} actions");
+                    }
+                    v[i * a + p] = 1.0;
+                }
+            }
+            parts.push(Tensor::from_vec(v, (rows, a), &dev)?);
+        }
+        if self.cfg.prev_reward {
+            if prev.rewards.len() != rows {
+                bail!("policy: {} previous rewards for {rows} rows", prev.rewards.len());
+            }
+            parts.push(Tensor::from_slice(prev.rewards, (rows, 1), &dev)?);
+        }
+        Tensor::cat(&parts, 1)
+    }
+
+    fn heads(&self, h: &Tensor) -> Result<PolicyOutput> {
+        Ok(PolicyOutput { logits: self.actor.forward(h)?, value: self.critic.forward(h)?.squeeze(1)? })
+    }
+
+    /// The fully connected layer's output (B, hidden) of the towers.
+    fn features(&self, input: &PolicyInput) -> Result<Tensor> {
         if input.variant() != self.cfg.variant {
             bail!("policy: a {:?} input for a {:?} policy", input.variant(), self.cfg.variant);
         }
@@ -227,8 +467,7 @@ impl Policy {
             }
             feats.push(x.flatten_from(1)?);
         }
-        let h = crate::ops::relu(&self.fc.forward(&Tensor::cat(&feats, 1)?)?)?;
-        Ok(PolicyOutput { logits: self.actor.forward(&h)?, value: self.critic.forward(&h)?.squeeze(1)? })
+        crate::ops::relu(&self.fc.forward(&Tensor::cat(&feats, 1)?)?)
     }
 }
 
@@ -254,6 +493,7 @@ mod tests {
     use candle_core::Device;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use std::collections::BTreeMap;
 
     fn plane(rng: &mut ChaCha8Rng, b: usize, c: usize, s: usize) -> Tensor {
         let v: Vec<f32> = (0..b * c * s * s).map(|_| rng.random::<f32>()).collect();
@@ -331,6 +571,204 @@ mod tests {
         }
     }
 
+    fn gru_config() -> PolicyConfig {
+        PolicyConfig {
+            core: Core::Gru { hidden: 8 },
+            prev_action: true,
+            prev_reward: true,
+            ..PolicyConfig::tiny(PolicyVariant::Ours)
+        }
+    }
+
+    /// Previous inputs of `rows` rows, with episode starts where `starts` says.
+    fn prev_of(starts: &[bool], seed: u64) -> (Vec<Option<u32>>, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        starts
+            .iter()
+            .map(|&s| if s { (None, 0.0) } else { (Some(rng.random_range(0..6)), rng.random_range(-1.0..1.0)) })
+            .unzip()
+    }
+
+    fn random_state(b: usize, h: usize, seed: u64) -> Tensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..b * h).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, (b, h), &Device::Cpu).unwrap()
+    }
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn configs_without_the_core_fields_are_feedforward() {
+        let mut json = serde_json::to_value(PolicyConfig::small()).unwrap();
+        let obj = json.as_object_mut().unwrap();
+        for k in ["core", "prev_action", "prev_reward"] {
+            assert!(obj.remove(k).is_some(), "{k} is serialised");
+        }
+        let old: PolicyConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old, PolicyConfig::small());
+        assert_eq!((old.core, old.state_size(), old.has_memory()), (Core::Feedforward, 0, false));
+        let gru = gru_config();
+        let text = serde_json::to_string(&gru).unwrap();
+        assert!(text.contains(r#""core":{"kind":"gru","hidden":8}"#), "{text}");
+        assert_eq!(serde_json::from_str::<PolicyConfig>(&text).unwrap(), gru);
+        assert_eq!((gru.state_size(), gru.has_memory()), (8, true));
+        assert!(serde_json::from_str::<Core>(r#"{"kind":"gru"}"#).is_err());
+        assert!(serde_json::from_str::<Core>(r#"{"kind":"lstm","hidden":3}"#).is_err());
+        assert!(Model::<Policy>::new(&PolicyConfig { core: Core::Gru { hidden: 0 }, ..gru }, 1, &Device::Cpu).is_err());
+    }
+
+    /// The feedforward policy gives the same bits through every entry point, whatever the state
+    /// and previous inputs say.
+    #[test]
+    fn feedforward_step_and_sequence_are_the_plain_forward() {
+        let cfg = PolicyConfig::tiny(PolicyVariant::Ours);
+        let m = Model::<Policy>::new(&cfg, 3, &Device::Cpu).unwrap();
+        let x = input(&cfg, 6, 1);
+        let plain = m.net.forward(&x).unwrap();
+        let starts = [true, false, false, false, true, false];
+        let (actions, rewards) = prev_of(&starts, 2);
+        let prev = PrevInputs { actions: &actions, rewards: &rewards };
+        let h = m.net.initial_state(6).unwrap();
+        assert_eq!(h.dims(), [6, 0]);
+        let (step, h1) = m.net.forward_step(&x, &prev, &h).unwrap();
+        let (seq, h2) = m.net.forward_seq(&x, 3, &prev, &starts, &m.net.initial_state(2).unwrap()).unwrap();
+        for out in [&step, &seq] {
+            assert_eq!(bits(&out.logits), bits(&plain.logits));
+            assert_eq!(bits(&out.value), bits(&plain.value));
+        }
+        assert_eq!((h1.dims(), h2.dims()), ([6, 0].as_slice(), [2, 0].as_slice()));
+        assert!(m.net.forward_step(&x, &prev, &m.net.initial_state(5).unwrap()).is_err());
+        assert!(m.net.forward_seq(&x, 4, &prev, &starts, &h2).is_err(), "6 rows are not 4 steps");
+    }
+
+    /// The sequence forward is the step forward iterated, with the state zeroed at starts (so a
+    /// start forgets what came before it), and the previous inputs matter.
+    #[test]
+    fn gru_sequence_is_the_iterated_step_with_resets() {
+        let cfg = gru_config();
+        let m = Model::<Policy>::new(&cfg, 4, &Device::Cpu).unwrap();
+        let (t, b) = (4, 2);
+        let x = input(&cfg, t * b, 5);
+        let starts = [false, true, false, false, true, false, false, false];
+        let (actions, rewards) = prev_of(&starts, 6);
+        let h0 = random_state(b, 8, 7);
+        let (seq, last) =
+            m.net.forward_seq(&x, t, &PrevInputs { actions: &actions, rewards: &rewards }, &starts, &h0).unwrap();
+        assert_eq!((seq.logits.dims(), seq.value.dims()), ([t * b, NUM_ACTIONS].as_slice(), [t * b].as_slice()));
+        let rows = |x: &PolicyInput, r: usize| {
+            let PolicyInput::Ours { map, mask } = x else { panic!() };
+            PolicyInput::Ours { map: map.narrow(0, r, b).unwrap(), mask: mask.narrow(0, r, b).unwrap() }
+        };
+        let mut h = h0.clone();
+        for s in 0..t {
+            let keep: Vec<f32> = starts[s * b..(s + 1) * b].iter().map(|&x| if x { 0.0 } else { 1.0 }).collect();
+            h = h.broadcast_mul(&Tensor::from_vec(keep, (b, 1), &Device::Cpu).unwrap()).unwrap();
+            let prev = PrevInputs { actions: &actions[s * b..(s + 1) * b], rewards: &rewards[s * b..(s + 1) * b] };
+            let (out, next) = m.net.forward_step(&rows(&x, s * b), &prev, &h).unwrap();
+            let want = seq.logits.narrow(0, s * b, b).unwrap();
+            let diff = (out.logits - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "step {s}: {diff}");
+            h = next;
+        }
+        let diff = (h - &last).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5);
+        // Environment 1 starts at step 0: its outputs do not depend on its h0; environment 0's do.
+        let other = random_state(b, 8, 8);
+        let (seq2, _) =
+            m.net.forward_seq(&x, t, &PrevInputs { actions: &actions, rewards: &rewards }, &starts, &other).unwrap();
+        let l1 = seq.logits.to_vec2::<f32>().unwrap();
+        let l2 = seq2.logits.to_vec2::<f32>().unwrap();
+        for s in 0..t {
+            assert_eq!(l1[s * b + 1], l2[s * b + 1], "env 1 started afresh");
+        }
+        assert_ne!(l1[0], l2[0], "env 0 remembers its h0");
+        // The previous action is an input.
+        let mut moved = actions.clone();
+        moved[2] = Some((actions[2].unwrap() + 1) % 6);
+        let (seq3, _) =
+            m.net.forward_seq(&x, t, &PrevInputs { actions: &moved, rewards: &rewards }, &starts, &h0).unwrap();
+        assert_ne!(seq3.logits.to_vec2::<f32>().unwrap()[2], l1[2]);
+        // The GRU's variables: zero biases, Kaiming-bounded weights.
+        let vars = var_bytes(m.varmap());
+        let get = |n: &str| &vars.iter().find(|(k, _)| k == n).unwrap().1;
+        assert!(get("core.ih.bias").iter().chain(get("core.hh.bias")).all(|v| *v == 0.0));
+        let bound = (6.0f32 / 8.0).sqrt();
+        let w = get("core.hh.weight");
+        assert!(w.len() == 24 * 8 && w.iter().all(|v| v.abs() <= bound) && w.iter().any(|v| v.abs() > bound / 2.0));
+    }
+
+    /// Back-propagation through a 4-step sequence (an episode start in the middle of environment
+    /// 1's) against central finite differences, on entries of the GRU's, the fully connected
+    /// layer's and a head's weights; and the gradient reaches the first step's observation
+    /// through the recurrence, except across a start.
+    #[test]
+    fn bptt_gradients_match_finite_differences() {
+        let cfg = gru_config();
+        let m = Model::<Policy>::new(&cfg, 9, &Device::Cpu).unwrap();
+        let (t, b) = (4, 2);
+        let x = input(&cfg, t * b, 10);
+        let starts = [false, false, false, false, false, true, false, false];
+        let (actions, rewards) = prev_of(&starts, 11);
+        let h0 = random_state(b, 8, 12);
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let wl: Vec<f32> = (0..t * b * NUM_ACTIONS).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let wv: Vec<f32> = (0..t * b).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let wl = Tensor::from_vec(wl, (t * b, NUM_ACTIONS), &Device::Cpu).unwrap();
+        let wv = Tensor::from_vec(wv, t * b, &Device::Cpu).unwrap();
+        let loss_of = |x: &PolicyInput| {
+            let prev = PrevInputs { actions: &actions, rewards: &rewards };
+            let (out, _) = m.net.forward_seq(x, t, &prev, &starts, &h0).unwrap();
+            let a = (out.logits * &wl).unwrap().sum_all().unwrap();
+            let v = (out.value * &wv).unwrap().sum_all().unwrap();
+            (a + v).unwrap()
+        };
+        let grads = loss_of(&x).backward().unwrap();
+        let vars: BTreeMap<String, candle_core::Var> =
+            m.varmap().data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let eps = 1e-2f32;
+        let mut checked = 0;
+        for name in ["core.hh.weight", "core.ih.weight", "core.hh.bias", "core.ih.bias", "fc.weight", "critic.weight"] {
+            let var = &vars[name];
+            let g = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let w0 = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let mut order: Vec<usize> = (0..g.len()).collect();
+            order.sort_by(|&i, &j| g[j].abs().total_cmp(&g[i].abs()));
+            assert!(g[order[0]].abs() > 1e-2, "{name}: the largest gradient is {}", g[order[0]]);
+            for &i in order.iter().take(4) {
+                let at = |delta: f32| {
+                    let mut w = w0.clone();
+                    w[i] += delta;
+                    var.set(&Tensor::from_vec(w, var.dims(), &Device::Cpu).unwrap()).unwrap();
+                    f64::from(loss_of(&x).to_scalar::<f32>().unwrap())
+                };
+                let fd = ((at(eps) - at(-eps)) / (2.0 * f64::from(eps))) as f32;
+                var.set(&Tensor::from_vec(w0.clone(), var.dims(), &Device::Cpu).unwrap()).unwrap();
+                let tol = 2e-2 * g[i].abs().max(fd.abs()) + 2e-3;
+                assert!((fd - g[i]).abs() <= tol, "{name}[{i}]: back-propagated {} vs finite differences {fd}", g[i]);
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 24);
+        // The last step's value through the recurrence back to the first step's map: non-zero for
+        // environment 0, exactly zero for environment 1 (its episode starts at step 2).
+        let PolicyInput::Ours { map, mask } = &x else { panic!() };
+        let map = candle_core::Var::from_tensor(map).unwrap();
+        let xv = PolicyInput::Ours { map: map.as_tensor().clone(), mask: mask.clone() };
+        let prev = PrevInputs { actions: &actions, rewards: &rewards };
+        let (out, _) = m.net.forward_seq(&xv, t, &prev, &starts, &h0).unwrap();
+        let last = out.value.narrow(0, (t - 1) * b, b).unwrap().sum_all().unwrap();
+        let gm = last.backward().unwrap();
+        let gm = gm.get(map.as_tensor()).unwrap();
+        let row_norm = |r: usize| gm.get(r).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(row_norm(0) > 1e-6, "step 0 of env 0 reaches step 3: {}", row_norm(0));
+        assert_eq!((row_norm(1), row_norm(b + 1)), (0.0, 0.0), "env 1's steps before its start do not");
+        assert!(row_norm(2 * b + 1) > 1e-6);
+        let ghh = grads.get(vars["core.hh.weight"].as_tensor()).unwrap();
+        assert!(ghh.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 1e-3);
+    }
+
     #[test]
     fn checkpoint_round_trip_and_refusal() {
         let dir = tempfile::tempdir().unwrap();
@@ -346,5 +784,19 @@ mod tests {
         assert!(err.contains("configuration differs at `/seg_classes`"), "{err}");
         let ours = Model::<Policy>::new(&PolicyConfig::tiny(PolicyVariant::Ours), 5, &Device::Cpu).unwrap();
         assert!(ours.load(&path).unwrap_err().to_string().contains("/variant"));
+        // A checkpoint written before the core fields existed loads into the feedforward policy.
+        let cfg = PolicyConfig::tiny(PolicyVariant::Gaple);
+        let mut old = serde_json::to_value(&cfg).unwrap();
+        for k in ["core", "prev_action", "prev_reward"] {
+            old.as_object_mut().unwrap().remove(k);
+        }
+        let old_path = dir.path().join("old.safetensors");
+        crate::checkpoint::save_with(&old_path, Policy::KIND, &old, a.varmap(), &Default::default()).unwrap();
+        let c = Model::<Policy>::new(&cfg, 7, &Device::Cpu).unwrap();
+        c.load(&old_path).unwrap();
+        assert_eq!(var_bytes(c.varmap()), var_bytes(a.varmap()));
+        let gru_cfg = PolicyConfig { core: Core::Gru { hidden: 4 }, ..cfg };
+        let gru = Model::<Policy>::new(&gru_cfg, 5, &Device::Cpu).unwrap();
+        assert!(gru.load(&old_path).unwrap_err().to_string().contains("/core"));
     }
 }

@@ -20,7 +20,9 @@ use cogmap_env_server::pool::env_seed;
 use cogmap_models::nets::PolicyConfig;
 use cogmap_rollout::obs::{ObsError, PlaneSpec, batch_input};
 use cogmap_rollout::predicted::PredictError;
-use cogmap_rollout::{Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyReplica, ReplicaError, WeightsSnapshot};
+use cogmap_rollout::{
+    Chunk, ChunkBuilder, ChunkError, ChunkHeader, PolicyMemory, PolicyReplica, ReplicaError, WeightsSnapshot,
+};
 use cogmap_sim::episode::{Env, EnvError, EpisodeConfig, World};
 use cogmap_sim::nav::Action;
 use cogmap_sim::render::Camera;
@@ -136,12 +138,15 @@ pub struct ActorStats {
     pub steps_discarded: u64,
 }
 
-/// The actor: a batch of environments, a policy replica, one chunk builder per environment.
+/// The actor: a batch of environments, a policy replica, one chunk builder per environment, and
+/// the policy's memory of each environment (recurrent state, previous action and reward: zeroed
+/// when its episode starts and when the environments are rebuilt, kept across weight updates).
 pub struct Actor {
     cfg: ActorConfig,
     envs: Box<dyn EnvBatch>,
     obs: Vec<Vec<Vec<f32>>>,
     builders: Vec<ChunkBuilder>,
+    memory: PolicyMemory,
     replica: PolicyReplica,
     rng: ChaCha8Rng,
     sequence: u64,
@@ -185,7 +190,8 @@ impl Actor {
         let builders = (0..envs.len()).map(|_| ChunkBuilder::new(&cfg.policy, cfg.chunk_steps)).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(cfg.seed ^ splitmix64(cfg.actor_id)));
         rng.set_stream(cfg.incarnation);
-        Ok(Self { cfg, envs, obs, builders, replica, rng, sequence: 0, stats: ActorStats::default(), device })
+        let memory = PolicyMemory::new(&cfg.policy, envs.len());
+        Ok(Self { cfg, envs, obs, builders, memory, replica, rng, sequence: 0, stats: ActorStats::default(), device })
     }
 
     /// The configuration.
@@ -257,10 +263,17 @@ impl Actor {
         let policy = self.cfg.policy.clone();
         let version = self.weight_version();
         let n = self.envs.len();
+        let slots: Vec<usize> = (0..n).collect();
         let mut done = 0;
         while done < self.cfg.chunk_steps {
+            for (i, b) in self.builders.iter_mut().enumerate() {
+                if b.is_empty() {
+                    let prev = self.memory.prev(i).map(|(a, r)| (a as u8, r));
+                    b.begin(prev, self.memory.state(i))?;
+                }
+            }
             let input = batch_input(&policy, &self.obs, &self.device)?;
-            let out = self.replica.model().net.forward(&input)?;
+            let out = self.memory.step(&self.replica.model().net, &input, &slots)?;
             let logits = out.logits.to_vec2::<f32>()?;
             let values = out.value.to_vec1::<f32>()?;
             let mut actions = Vec::with_capacity(n);
@@ -286,6 +299,9 @@ impl Actor {
                         if let Some(e) = &t.end {
                             self.stats.episodes += 1;
                             self.stats.successes += u64::from(e.success);
+                            self.memory.reset(i);
+                        } else {
+                            self.memory.record(i, u32::from(a), t.reward);
                         }
                         self.builders[i].push(&self.obs[i], a, t.reward, logp, value, t.end)?;
                         self.obs[i] = t.next;
@@ -304,6 +320,7 @@ impl Actor {
                     );
                     self.obs = obs;
                     self.builders = (0..n).map(|_| ChunkBuilder::new(&policy, self.cfg.chunk_steps)).collect();
+                    self.memory.reset_all();
                     done = 0;
                 }
                 Stepped::Stopped => return Ok(Vec::new()),

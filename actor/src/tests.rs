@@ -136,3 +136,68 @@ fn same_seed_same_chunks() {
     assert_eq!(a, 1);
     assert!(lp <= 0.0 && lp > -1e-3);
 }
+
+/// A recurrent actor's chunks carry what their first step started from: replaying a chunk with
+/// the sequence forward from its state gives the values the actor acted with, and the next chunk
+/// of the same environment starts from the state and previous inputs the replay ends in.
+#[test]
+#[allow(clippy::needless_range_loop)]
+fn recurrent_chunks_replay_to_the_actors_values() {
+    use cogmap_models::nets::{Core, PrevInputs};
+    let policy = PolicyConfig {
+        core: Core::Gru { hidden: 6 },
+        prev_action: true,
+        prev_reward: true,
+        ..PolicyConfig::tiny(PolicyVariant::Ours)
+    };
+    let world = Arc::new(World::new(generate_split(Split::Train, 0).unwrap()).unwrap());
+    let episode = EpisodeConfig { max_steps: 7, ..EpisodeConfig::default() };
+    let envs = make_envs(&[world], &policy, &episode, 2, 3, 11).unwrap();
+    let cfg = ActorConfig {
+        actor_id: 3,
+        incarnation: 7,
+        chunk_steps: 5,
+        seed: 11,
+        policy: policy.clone(),
+        weight_seed: 5,
+        obs: PlaneSpec::default(),
+    };
+    let mut actor = Actor::new(cfg, envs).unwrap();
+    let model = Model::<Policy>::new(&policy, 5, &Device::Cpu).unwrap();
+    let rounds: Vec<Vec<Chunk>> = (0..3).map(|_| actor.collect().unwrap()).collect();
+    for env in 0..2 {
+        let first = &rounds[0][env];
+        assert_eq!((first.prev_action, first.initial_state.clone()), (None, vec![0.0; 6]));
+        for r in 0..3 {
+            let c = &rounds[r][env];
+            c.validate(&policy, 5).unwrap();
+            let batch = cogmap_rollout::ChunkBatch::stack(&[c]).unwrap();
+            let input = batch.input(policy.variant, &Device::Cpu).unwrap();
+            let h0 = batch.initial_state(&Device::Cpu).unwrap();
+            // The first 5 rows only, so that the returned state is the one after step 4.
+            let rows = |t: &candle_core::Tensor| t.narrow(0, 0, 5).unwrap();
+            let cogmap_models::nets::PolicyInput::Ours { map, mask } = input else { panic!() };
+            let input = cogmap_models::nets::PolicyInput::Ours { map: rows(&map), mask: rows(&mask) };
+            let prev = PrevInputs { actions: &batch.prev_actions[..5], rewards: &batch.prev_rewards[..5] };
+            let (out, h) = model.net.forward_seq(&input, 5, &prev, &batch.starts[..5], &h0).unwrap();
+            let values = out.value.to_vec1::<f32>().unwrap();
+            for (v, b) in values.iter().zip(&c.behaviour_values) {
+                assert!((v - b).abs() < 1e-4, "replayed value {v} vs the actor's {b}");
+            }
+            if r < 2 {
+                let next = &rounds[r + 1][env];
+                if c.dones[4] {
+                    assert_eq!((next.prev_action, next.initial_state.clone()), (None, vec![0.0; 6]));
+                } else {
+                    assert_eq!((next.prev_action, next.prev_reward), (Some(c.actions[4]), c.rewards[4]));
+                    let h = h.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    for (a, b) in h.iter().zip(&next.initial_state) {
+                        assert!((a - b).abs() < 1e-4, "state {a} vs {b}");
+                    }
+                }
+            }
+        }
+    }
+    assert!(rounds.iter().flatten().any(|c| c.dones.iter().any(|d| *d)), "episodes end inside chunks");
+    assert!(rounds.iter().flatten().any(|c| c.initial_state.iter().any(|v| *v != 0.0)));
+}

@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use cogmap_models::checkpoint::{self as ckpt, CheckpointError, Meta, SaveOptions};
-use cogmap_models::nets::{Network, Policy};
+use cogmap_models::nets::{Network, Policy, PolicyConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -228,6 +228,7 @@ pub fn load(path: &Path) -> Result<Learner, LearnerCheckpointError> {
     let rng = state.rng.restore().map_err(|reason| LearnerCheckpointError::State { origin: origin.clone(), reason })?;
     let mut learner = Learner::new(state.config)?;
     let config = learner.model().config_json().map_err(LearnerError::from)?;
+    let config = cogmap_models::nets::expected_config::<PolicyConfig>(&config, &meta.config);
     let varmap = learner.model().varmap().clone();
     ckpt::load_into_with_optimizer(path, Policy::KIND, &config, &varmap, learner.optimizer_mut())?;
     learner.restore_parts(state.version, Counters::from_map(&meta.counters), rng, state.dedup);

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use candle_core::{Device, Tensor};
 use cogmap_models::checkpoint;
-use cogmap_models::loss::{A3cConfig, A3cLoss, a3c_loss};
+use cogmap_models::loss::{A3cConfig, A3cLoss, Rollout, a3c_loss};
 use cogmap_models::nets::{Model, NetError, Policy, PolicyConfig};
 use cogmap_models::optim::{LrSchedule, OptimError, Optimizer, RmsProp, RmsPropConfig, clip_grad_norm};
 use rand::SeedableRng;
@@ -56,6 +56,9 @@ pub struct LearnerConfig {
     /// Largest forward jump of the version a chunk from a newer version may cause; a chunk further
     /// ahead is refused.
     pub max_version_jump: u64,
+    /// Partial-episode bootstrapping (Pardo et al. 2018): an episode cut by its step limit is not
+    /// a terminal for the value; its last target is bootstrapped ([`timeout_rewards`]).
+    pub bootstrap_timeouts: bool,
 }
 
 impl Default for LearnerConfig {
@@ -75,6 +78,7 @@ impl Default for LearnerConfig {
             dedup_window: 4096,
             dedup_streams: 1024,
             max_version_jump: 1_000_000,
+            bootstrap_timeouts: true,
         }
     }
 }
@@ -282,6 +286,22 @@ pub struct ApplyOutcome {
     pub episodes: Vec<EpisodeSummary>,
     /// Whether a weight broadcast is due ([`LearnerConfig::broadcast_every`] was crossed).
     pub broadcast_due: bool,
+}
+
+/// The rewards with partial-episode bootstrapping (Pardo et al. 2018): a step that ended its
+/// episode by the step limit (`truncated`) gets `r_t + gamma * V(x_t)` and stays a `done`, so
+/// that its target is `r_t + gamma * V(x_t)` instead of the terminal's `r_t`, in the n-step
+/// returns and in V-trace alike. `values` are the learner's own (detached) V(x_t). The state the
+/// cut episode would have reached is never observed (the observation after the cut is the next
+/// episode's start), so the bootstrap is the value of the last observation the agent acted on,
+/// the state one step before the cut.
+pub fn timeout_rewards(rewards: &[f32], truncated: &[bool], values: &[f32], gamma: f32) -> Vec<f32> {
+    rewards
+        .iter()
+        .zip(truncated.iter().chain(std::iter::repeat(&false)))
+        .zip(values.iter().chain(std::iter::repeat(&0.0)))
+        .map(|((&r, &cut), &v)| if cut { r + gamma * v } else { r })
+        .collect()
 }
 
 /// Remembers which (actor, incarnation, sequence) were applied, within bounds: per incarnation the
@@ -539,24 +559,46 @@ impl Learner {
         Ok(self.loss(&batch)?.1)
     }
 
+    /// The loss of a batch: the policy runs over the chunks as sequences of T + 1 observations
+    /// from their initial states (the bootstrap observation from the state after step T - 1),
+    /// back-propagating through each chunk.
     fn loss(&self, batch: &ChunkBatch) -> Result<(A3cLoss, LossTerms), LearnerError> {
         let (t, b) = (batch.steps, batch.envs);
         let n = t * b;
-        let out = self.model.net.forward(&batch.input(self.cfg.policy.variant, &self.device)?)?;
+        let input = batch.input(self.cfg.policy.variant, &self.device)?;
+        let h0 = batch.initial_state(&self.device)?;
+        let (out, _) = self.model.net.forward_seq(&input, t + 1, &batch.prev_inputs(), &batch.starts, &h0)?;
         let logits = out.logits.narrow(0, 0, n)?;
         let values = out.value.narrow(0, 0, n)?;
         let bootstrap = out.value.narrow(0, n, b)?.detach().to_vec1::<f32>()?;
+        let host_values = values.detach().to_vec1::<f32>()?;
+        let rewards = if self.cfg.bootstrap_timeouts {
+            timeout_rewards(&batch.rewards, &batch.truncated, &host_values, self.cfg.a3c.gamma)
+        } else {
+            batch.rewards.clone()
+        };
         let (loss, mean_rho) = match &self.cfg.vtrace {
-            None => (a3c_loss(&batch.rollout(&logits, &values, &bootstrap), &self.cfg.a3c)?, 1.0),
+            None => {
+                let rollout = Rollout {
+                    steps: t,
+                    envs: b,
+                    logits: &logits,
+                    values: &values,
+                    actions: &batch.actions,
+                    rewards: &rewards,
+                    dones: &batch.dones,
+                    bootstrap: &bootstrap,
+                };
+                (a3c_loss(&rollout, &self.cfg.a3c)?, 1.0)
+            }
             Some(vcfg) => {
                 let target_logp = action_log_probs(&logits, &batch.actions)?;
-                let host_values = values.detach().to_vec1::<f32>()?;
                 let input = VtraceInput {
                     steps: t,
                     envs: b,
                     behaviour_logp: &batch.behaviour_logp,
                     target_logp: &target_logp,
-                    rewards: &batch.rewards,
+                    rewards: &rewards,
                     dones: &batch.dones,
                     values: &host_values,
                     bootstrap: &bootstrap,
@@ -844,6 +886,99 @@ pub(crate) mod tests {
         assert_eq!((replica.version(), weight_bits(replica.model())), (Some(1), w1));
         let mut other = PolicyReplica::new(&PolicyConfig::tiny(PolicyVariant::Aop), 1, &Device::Cpu).unwrap();
         assert!(other.update(&v1).is_err());
+    }
+
+    /// A step-limit end's target is the terminal's plus gamma * V(x_t) (A3C), rho_t * gamma *
+    /// V(x_t) (V-trace); with the flag off they are the same.
+    #[test]
+    fn timeouts_bootstrap_from_the_last_value() {
+        for vt in [None, Some(VtraceConfig::default())] {
+            for bootstrap in [true, false] {
+                let l =
+                    Learner::new(LearnerConfig { vtrace: vt, bootstrap_timeouts: bootstrap, ..tiny_config() }).unwrap();
+                let mut c = chunk(&l, 0, 3);
+                c.dones = vec![false, false, false, true, false, false, false, false];
+                let end = EpisodeSummary { episode_return: 0.0, length: 30, success: false, min_steps: 4 };
+                c.episodes = vec![end];
+                let mut goal = c.clone();
+                goal.episodes[0].success = true;
+                let run = |c: &Chunk| l.loss(&ChunkBatch::stack(&[c]).unwrap()).unwrap().0;
+                let (cut, reached) = (run(&c), run(&goal));
+                let gamma = l.config().a3c.gamma;
+                let batch = ChunkBatch::stack(&[&c]).unwrap();
+                assert!(batch.truncated[3]);
+                let input = batch.input(PolicyVariant::Ours, &Device::Cpu).unwrap();
+                let (out, _) = l
+                    .model()
+                    .net
+                    .forward_seq(
+                        &input,
+                        9,
+                        &batch.prev_inputs(),
+                        &batch.starts,
+                        &batch.initial_state(&Device::Cpu).unwrap(),
+                    )
+                    .unwrap();
+                let v3 = out.value.to_vec1::<f32>().unwrap()[3];
+                assert!(v3.abs() > 1e-3, "a value to bootstrap from: {v3}");
+                let rho = match vt {
+                    None => 1.0,
+                    Some(_) => {
+                        let lp = action_log_probs(&out.logits.narrow(0, 0, 8).unwrap(), &batch.actions).unwrap();
+                        (lp[3] - c.behaviour_logp[3]).exp().min(1.0)
+                    }
+                };
+                let want = if bootstrap { rho * gamma * v3 } else { 0.0 };
+                let got = cut.returns[3] - reached.returns[3];
+                assert!((got - want).abs() < 1e-5, "{vt:?} {bootstrap}: {got} vs {want}");
+                assert_eq!(cut.returns[4..], reached.returns[4..], "the next episode is untouched");
+            }
+        }
+        assert_eq!(timeout_rewards(&[1.0, 2.0], &[false, true], &[5.0, 10.0], 0.5), [1.0, 7.0]);
+        let old = r#"{"seed": 4}"#;
+        assert!(serde_json::from_str::<LearnerConfig>(old).unwrap().bootstrap_timeouts, "on by default");
+    }
+
+    /// A recurrent learner learns from recurrent chunks, and its checkpoint resumes it exactly.
+    #[test]
+    fn a_recurrent_learner_updates_and_resumes() {
+        use cogmap_models::nets::Core;
+        let policy = PolicyConfig {
+            core: Core::Gru { hidden: 6 },
+            prev_action: true,
+            ..PolicyConfig::tiny(PolicyVariant::Ours)
+        };
+        let cfg = LearnerConfig { policy, ..tiny_config() };
+        for vt in [None, Some(VtraceConfig::default())] {
+            let mut l = Learner::new(LearnerConfig { vtrace: vt, ..cfg.clone() }).unwrap();
+            let c = chunk(&l, 0, 21);
+            assert_eq!(c.initial_state.len(), 6);
+            let before = l.evaluate(&[&c]).unwrap();
+            let out = l.apply(vec![c.clone()]).unwrap();
+            assert_eq!((out.accepted, out.refused.len()), (1, 0));
+            assert!(out.updates[0].grad_norm.is_finite() && out.updates[0].grad_norm > 0.0);
+            let after = l.evaluate(&[&c]).unwrap();
+            // V-trace's targets move with the policy, so only the plain A3C loss must fall.
+            if vt.is_none() {
+                assert!(after.total < before.total, "loss {} -> {}", before.total, after.total);
+            }
+            let mut ff = Chunk::synthetic(&tiny_config().policy, 8, 2);
+            ff.header = ChunkHeader { sequence: 9, weight_version: l.version(), ..c.header };
+            let out = l.apply(vec![ff]).unwrap();
+            assert!(matches!(out.refused[0].1, Refusal::Invalid(ChunkError::StateSize { expected: 6, found: 0 })));
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let cd = crate::checkpoint::CheckpointDir::new(dir.path(), 3).unwrap();
+        let mut a = Learner::new(cfg).unwrap();
+        a.apply(vec![chunk(&a, 0, 1)]).unwrap();
+        cd.save(&a).unwrap();
+        let mut b = cd.resume().unwrap().learner.unwrap();
+        assert_eq!(b.config(), a.config());
+        assert_eq!(weight_bits(b.model()), weight_bits(a.model()));
+        let c = chunk(&a, 1, 5);
+        a.apply(vec![c.clone()]).unwrap();
+        b.apply(vec![c]).unwrap();
+        assert_eq!(weight_bits(b.model()), weight_bits(a.model()));
     }
 
     #[test]

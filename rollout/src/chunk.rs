@@ -6,29 +6,35 @@
 //! chunk `b`), which is the layout of [`cogmap_models::loss::Rollout`].
 //!
 //! The encoding ([`Chunk::encode`] / [`Chunk::decode`]) is what both transports (gRPC and iceoryx2)
-//! ship, so "both transports deliver identical chunks" is byte equality. Version 1, little-endian:
+//! ship, so "both transports deliver identical chunks" is byte equality. Version 2, little-endian:
 //!
 //! | bytes | field |
 //! |---|---|
 //! | 4 | magic `CGCK` |
-//! | 2 | format version (1) |
+//! | 2 | format version (2) |
 //! | 2 | plane count P |
 //! | 4 | steps T |
 //! | 4 | finished episodes E |
+//! | 4 | recurrent state size H (0 for a feedforward policy) |
 //! | 40 | actor id, incarnation, sequence, env id, weight version (u64 each) |
 //! | P x (1 + n + 8) | per plane: name length n (u8), UTF-8 name, channels (u32), side (u32) |
 //! | P x 4(T+1)CS² | per plane: the (T+1, C, S, S) f32 observations, the last one the bootstrap observation |
 //! | T, T | actions (u8), dones (u8 0/1) |
 //! | 3 x 4T | rewards, behaviour log-probabilities, behaviour values (f32) |
+//! | 1, 1, 4 | before step 0: whether it starts an episode (u8 0/1), the previous action (u8, 0 if it does), the previous reward (f32, 0 if it does) |
+//! | 4H | the policy's recurrent state step 0 started from (f32) |
 //! | E x 13 | per episode: return (f32), length (u32), minimal steps (u32), success (u8 0/1) |
 //! | 8 | XXH64 (seed 0) of every byte before it |
+//!
+//! Version 2 added H, the step-0 context and the state (what a recurrent learner needs to replay
+//! a chunk from where the actor was); version 1 had neither.
 //!
 //! Decoding computes the exact length from the prefix before allocating anything, so arbitrary
 //! bytes never make it panic or allocate more than their own size.
 
 use candle_core::{Device, Tensor};
 use cogmap_models::loss::Rollout;
-use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant};
+use cogmap_models::nets::{PolicyConfig, PolicyInput, PolicyVariant, PrevInputs};
 
 use xxhash_rust::xxh64::xxh64;
 
@@ -36,10 +42,13 @@ use xxhash_rust::xxh64::xxh64;
 pub const MAGIC: [u8; 4] = *b"CGCK";
 
 /// The encoding version this build writes and the only one it reads.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 
 /// Bytes of the fixed prefix before the plane descriptors.
-const PREFIX: usize = 4 + 2 + 2 + 4 + 4 + 40;
+const PREFIX: usize = 4 + 2 + 2 + 4 + 4 + 4 + 40;
+
+/// Bytes of the step-0 context (start flag, previous action, previous reward).
+const CONTEXT_BYTES: usize = 1 + 1 + 4;
 
 /// Bytes of one encoded episode summary.
 const EPISODE_BYTES: usize = 13;
@@ -122,6 +131,13 @@ pub struct Chunk {
     pub behaviour_values: Vec<f32>,
     /// The episodes that ended inside the chunk, one per `true` in `dones`, in order.
     pub episodes: Vec<EpisodeSummary>,
+    /// The action taken before step 0, `None` if step 0 is its episode's first.
+    pub prev_action: Option<u8>,
+    /// The reward received before step 0 (0 if step 0 is its episode's first).
+    pub prev_reward: f32,
+    /// The policy's recurrent state before step 0 ([`PolicyConfig::state_size`] values, none for
+    /// a feedforward policy).
+    pub initial_state: Vec<f32>,
 }
 
 /// Why a chunk was refused (by [`Chunk::decode`], [`Chunk::validate`] or [`ChunkBatch::stack`]).
@@ -275,6 +291,17 @@ pub enum ChunkError {
         /// Index of the summary.
         index: usize,
     },
+    /// The recurrent state is not the policy's size.
+    #[error("chunk carries a recurrent state of {found} values; the policy's has {expected}")]
+    StateSize {
+        /// The policy's state size.
+        expected: usize,
+        /// Values in the chunk.
+        found: usize,
+    },
+    /// A reward before step 0 although step 0 starts an episode.
+    #[error("chunk starts an episode at step 0 but has a previous reward {0}")]
+    RewardAtStart(f32),
     /// Chunks stacked into one batch differ in length or planes.
     #[error("cannot stack chunks: {0}")]
     Mismatch(String),
@@ -335,6 +362,17 @@ impl Chunk {
         {
             return Err(ChunkError::ActionOutOfRange { index, action, num_actions: cfg.num_actions });
         }
+        if self.initial_state.len() != cfg.state_size() {
+            return Err(ChunkError::StateSize { expected: cfg.state_size(), found: self.initial_state.len() });
+        }
+        check_finite("initial_state", &self.initial_state)?;
+        if let Some(action) = self.prev_action.filter(|a| usize::from(*a) >= cfg.num_actions) {
+            return Err(ChunkError::ActionOutOfRange { index: usize::MAX, action, num_actions: cfg.num_actions });
+        }
+        check_finite("prev_reward", &[self.prev_reward])?;
+        if self.prev_action.is_none() && self.prev_reward.to_bits() != 0 {
+            return Err(ChunkError::RewardAtStart(self.prev_reward));
+        }
         check_finite("rewards", &self.rewards)?;
         check_finite("behaviour_logp", &self.behaviour_logp)?;
         check_finite("behaviour_values", &self.behaviour_values)?;
@@ -361,12 +399,20 @@ impl Chunk {
         let t = self.steps();
         let descriptors: usize = self.planes.iter().map(|p| 1 + p.name.len() + 8).sum();
         let data: usize = self.planes.iter().map(|p| 4 * p.data.len()).sum();
-        PREFIX + descriptors + data + 2 * t + 12 * t + EPISODE_BYTES * self.episodes.len() + 8
+        PREFIX
+            + descriptors
+            + data
+            + 2 * t
+            + 12 * t
+            + CONTEXT_BYTES
+            + 4 * self.initial_state.len()
+            + EPISODE_BYTES * self.episodes.len()
+            + 8
     }
 
     /// The binary encoding (see the module documentation). Fails only for a chunk that the format
-    /// cannot represent (over 65535 planes, a name over 255 bytes, a field over 2^32 entries, or
-    /// per-step fields of unequal lengths).
+    /// cannot represent (over 65535 planes, a name over 255 bytes, a field over 2^32 entries,
+    /// per-step fields of unequal lengths, or a previous reward with no previous action).
     pub fn encode(&self) -> Result<Vec<u8>, ChunkError> {
         let t = self.steps();
         for (field, len) in [
@@ -382,12 +428,18 @@ impl Chunk {
         let planes = u16::try_from(self.planes.len()).map_err(|_| ChunkError::TooLarge { field: "planes" })?;
         let steps = u32::try_from(t).map_err(|_| ChunkError::TooLarge { field: "steps" })?;
         let episodes = u32::try_from(self.episodes.len()).map_err(|_| ChunkError::TooLarge { field: "episodes" })?;
+        let state =
+            u32::try_from(self.initial_state.len()).map_err(|_| ChunkError::TooLarge { field: "initial_state" })?;
+        if self.prev_action.is_none() && self.prev_reward.to_bits() != 0 {
+            return Err(ChunkError::RewardAtStart(self.prev_reward));
+        }
         let mut out = Vec::with_capacity(self.encoded_len());
         out.extend_from_slice(&MAGIC);
         out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
         out.extend_from_slice(&planes.to_le_bytes());
         out.extend_from_slice(&steps.to_le_bytes());
         out.extend_from_slice(&episodes.to_le_bytes());
+        out.extend_from_slice(&state.to_le_bytes());
         let h = &self.header;
         for v in [h.actor_id, h.incarnation, h.sequence, h.env_id, h.weight_version] {
             out.extend_from_slice(&v.to_le_bytes());
@@ -416,6 +468,10 @@ impl Chunk {
         put_f32s(&mut out, &self.rewards);
         put_f32s(&mut out, &self.behaviour_logp);
         put_f32s(&mut out, &self.behaviour_values);
+        out.push(u8::from(self.prev_action.is_none()));
+        out.push(self.prev_action.unwrap_or(0));
+        out.extend_from_slice(&self.prev_reward.to_le_bytes());
+        put_f32s(&mut out, &self.initial_state);
         for e in &self.episodes {
             out.extend_from_slice(&e.episode_return.to_le_bytes());
             out.extend_from_slice(&e.length.to_le_bytes());
@@ -443,6 +499,7 @@ impl Chunk {
         let n_planes = usize::from(u16::from_le_bytes(r.array()?));
         let t = u32::from_le_bytes(r.array()?) as usize;
         let n_episodes = u32::from_le_bytes(r.array()?) as usize;
+        let n_state = u32::from_le_bytes(r.array()?) as usize;
         let mut ids = [0u64; 5];
         for id in &mut ids {
             *id = u64::from_le_bytes(r.array()?);
@@ -470,10 +527,17 @@ impl Chunk {
             data_len = values.checked_mul(4).and_then(|x| x.checked_add(data_len)).ok_or(too_large("plane"))?;
             descriptors.push((name, channels, side, values));
         }
-        let needed = [Some(data_len), t.checked_mul(14), n_episodes.checked_mul(EPISODE_BYTES), Some(8)]
-            .into_iter()
-            .try_fold(r.pos, |acc, x| x.and_then(|x| acc.checked_add(x)))
-            .ok_or(too_large("steps"))?;
+        let needed = [
+            Some(data_len),
+            t.checked_mul(14),
+            Some(CONTEXT_BYTES),
+            n_state.checked_mul(4),
+            n_episodes.checked_mul(EPISODE_BYTES),
+            Some(8),
+        ]
+        .into_iter()
+        .try_fold(r.pos, |acc, x| x.and_then(|x| acc.checked_add(x)))
+        .ok_or(too_large("steps"))?;
         if bytes.len() < needed {
             return Err(ChunkError::Truncated { needed, found: bytes.len() });
         }
@@ -498,6 +562,17 @@ impl Chunk {
         let rewards = get_f32s(r.take(4 * t)?);
         let behaviour_logp = get_f32s(r.take(4 * t)?);
         let behaviour_values = get_f32s(r.take(4 * t)?);
+        let starts = flags(r.take(1)?, "starts_episode")?[0];
+        let action = r.array::<1>()?[0];
+        let prev_reward = f32::from_le_bytes(r.array()?);
+        if starts && action != 0 {
+            return Err(ChunkError::BadFlag { field: "prev_action", index: 0, value: action });
+        }
+        if starts && prev_reward.to_bits() != 0 {
+            return Err(ChunkError::RewardAtStart(prev_reward));
+        }
+        let prev_action = (!starts).then_some(action);
+        let initial_state = get_f32s(r.take(4 * n_state)?);
         let mut episodes = Vec::with_capacity(n_episodes);
         for index in 0..n_episodes {
             let episode_return = f32::from_le_bytes(r.array()?);
@@ -510,7 +585,19 @@ impl Chunk {
             };
             episodes.push(EpisodeSummary { episode_return, length, success, min_steps });
         }
-        Ok(Chunk { header, planes, actions, rewards, dones, behaviour_logp, behaviour_values, episodes })
+        Ok(Chunk {
+            header,
+            planes,
+            actions,
+            rewards,
+            dones,
+            behaviour_logp,
+            behaviour_values,
+            episodes,
+            prev_action,
+            prev_reward,
+            initial_state,
+        })
     }
 }
 
@@ -576,13 +663,33 @@ pub struct ChunkBuilder {
     chunk: Chunk,
     inputs: Vec<(&'static str, usize, usize)>,
     steps: usize,
+    state_size: usize,
 }
 
 impl ChunkBuilder {
     /// A builder of `steps`-step chunks of `cfg`'s planes.
     pub fn new(cfg: &PolicyConfig, steps: usize) -> Self {
         let inputs = cfg.inputs();
-        Self { chunk: empty_chunk(&inputs, steps), inputs, steps }
+        let state_size = cfg.state_size();
+        Self { chunk: empty_chunk(&inputs, steps, state_size), inputs, steps, state_size }
+    }
+
+    /// Sets what the chunk's step 0 starts from: the previous action and reward (`None`: step 0
+    /// starts an episode; the reward is then taken as 0) and the policy's recurrent state. Only
+    /// before the first step of a chunk; without it a chunk starts an episode from a zero state.
+    pub fn begin(&mut self, prev: Option<(u8, f32)>, state: &[f32]) -> Result<(), ChunkError> {
+        if !self.is_empty() {
+            return Err(ChunkError::Steps { steps: self.len(), max: self.steps });
+        }
+        if state.len() != self.state_size {
+            return Err(ChunkError::StateSize { expected: self.state_size, found: state.len() });
+        }
+        let c = &mut self.chunk;
+        c.prev_action = prev.map(|p| p.0);
+        c.prev_reward = prev.map_or(0.0, |p| p.1);
+        c.initial_state.clear();
+        c.initial_state.extend_from_slice(state);
+        Ok(())
     }
 
     /// Steps pushed since the last chunk.
@@ -634,7 +741,7 @@ impl ChunkBuilder {
             return Err(ChunkError::Steps { steps: 0, max: self.steps });
         }
         self.push_obs(bootstrap_obs)?;
-        let mut chunk = std::mem::replace(&mut self.chunk, empty_chunk(&self.inputs, self.steps));
+        let mut chunk = std::mem::replace(&mut self.chunk, empty_chunk(&self.inputs, self.steps, self.state_size));
         chunk.header = header;
         Ok(chunk)
     }
@@ -658,7 +765,7 @@ impl ChunkBuilder {
     }
 }
 
-fn empty_chunk(inputs: &[(&'static str, usize, usize)], steps: usize) -> Chunk {
+fn empty_chunk(inputs: &[(&'static str, usize, usize)], steps: usize, state_size: usize) -> Chunk {
     Chunk {
         header: ChunkHeader::default(),
         planes: inputs
@@ -676,6 +783,9 @@ fn empty_chunk(inputs: &[(&'static str, usize, usize)], steps: usize) -> Chunk {
         behaviour_logp: Vec::with_capacity(steps),
         behaviour_values: Vec::with_capacity(steps),
         episodes: Vec::new(),
+        prev_action: None,
+        prev_reward: 0.0,
+        initial_state: vec![0.0; state_size],
     }
 }
 
@@ -700,6 +810,20 @@ pub struct ChunkBatch {
     pub behaviour_logp: Vec<f32>,
     /// Behaviour values (T * B).
     pub behaviour_values: Vec<f32>,
+    /// Whether each step ended its episode by the step limit rather than at a goal (T * B): a
+    /// `done` whose episode summary says no success.
+    pub truncated: Vec<bool>,
+    /// Values of the recurrent state per chunk H (0 for a feedforward policy).
+    pub state_size: usize,
+    /// The recurrent states the chunks' step 0 started from, (B, H) row-major.
+    pub initial_state: Vec<f32>,
+    /// Whether each observation starts an episode ((T + 1) * B, time-major): step 0's from the
+    /// chunks, the others from the step before it ending its episode.
+    pub starts: Vec<bool>,
+    /// The action before each observation ((T + 1) * B), `None` where it starts an episode.
+    pub prev_actions: Vec<Option<u32>>,
+    /// The reward before each observation ((T + 1) * B), 0 where it starts an episode.
+    pub prev_rewards: Vec<f32>,
 }
 
 impl ChunkBatch {
@@ -721,7 +845,9 @@ impl ChunkBatch {
                         && p.data.len() == (t + 1) * p.obs_len()
                 });
             let lengths = [c.rewards.len(), c.dones.len(), c.behaviour_logp.len(), c.behaviour_values.len()];
-            if !same || lengths.iter().any(|&l| l != t) {
+            let episodes = c.dones.iter().filter(|d| **d).count() == c.episodes.len();
+            let state = c.initial_state.len() == first.initial_state.len();
+            if !same || !episodes || !state || lengths.iter().any(|&l| l != t) {
                 return Err(ChunkError::Mismatch(format!("chunk {:?} has other planes or lengths", c.header.key())));
             }
         }
@@ -743,6 +869,28 @@ impl ChunkBatch {
         let time_major = |f: &dyn Fn(&Chunk, usize) -> f32| -> Vec<f32> {
             (0..t).flat_map(|s| chunks.iter().map(move |c| (s, c))).map(|(s, c)| f(c, s)).collect()
         };
+        let mut truncated = vec![false; t * b];
+        for (e, c) in chunks.iter().enumerate() {
+            let ends = c.dones.iter().enumerate().filter(|(_, d)| **d).map(|(s, _)| s);
+            for (s, ep) in ends.zip(&c.episodes) {
+                truncated[s * b + e] = !ep.success;
+            }
+        }
+        let mut starts = Vec::with_capacity((t + 1) * b);
+        let mut prev_actions = Vec::with_capacity((t + 1) * b);
+        let mut prev_rewards = Vec::with_capacity((t + 1) * b);
+        for s in 0..=t {
+            for c in chunks {
+                let prev = if s == 0 {
+                    c.prev_action.map(|a| (u32::from(a), c.prev_reward))
+                } else {
+                    (!c.dones[s - 1]).then(|| (u32::from(c.actions[s - 1]), c.rewards[s - 1]))
+                };
+                starts.push(prev.is_none());
+                prev_actions.push(prev.map(|p| p.0));
+                prev_rewards.push(prev.map_or(0.0, |p| p.1));
+            }
+        }
         Ok(Self {
             steps: t,
             envs: b,
@@ -752,6 +900,12 @@ impl ChunkBatch {
             dones: (0..t).flat_map(|s| chunks.iter().map(move |c| c.dones[s])).collect(),
             behaviour_logp: time_major(&|c, s| c.behaviour_logp[s]),
             behaviour_values: time_major(&|c, s| c.behaviour_values[s]),
+            truncated,
+            state_size: first.initial_state.len(),
+            initial_state: chunks.iter().flat_map(|c| c.initial_state.iter().copied()).collect(),
+            starts,
+            prev_actions,
+            prev_rewards,
         })
     }
 
@@ -764,6 +918,16 @@ impl ChunkBatch {
             .map(|p| Tensor::from_slice(&p.data, (rows, p.channels, p.side, p.side), device))
             .collect::<candle_core::Result<Vec<_>>>()?;
         crate::obs::policy_input(variant, tensors)
+    }
+
+    /// The initial states (B, H) as a tensor.
+    pub fn initial_state(&self, device: &Device) -> candle_core::Result<Tensor> {
+        Tensor::from_slice(&self.initial_state, (self.envs, self.state_size), device)
+    }
+
+    /// The previous actions and rewards of all (T + 1) * B observations.
+    pub fn prev_inputs(&self) -> PrevInputs<'_> {
+        PrevInputs { actions: &self.prev_actions, rewards: &self.prev_rewards }
     }
 
     /// The [`Rollout`] of this batch for the loss, given the policy's `logits` and `values` of
@@ -810,7 +974,7 @@ impl Chunk {
             })
             .collect();
         let n = cfg.num_actions as f32;
-        Self {
+        let mut chunk = Self {
             header: ChunkHeader {
                 actor_id: rng.random_range(0..8),
                 incarnation: rng.random(),
@@ -825,7 +989,16 @@ impl Chunk {
             behaviour_logp: (0..steps).map(|_| -(n.ln()) + rng.random_range(-0.5..0.5f32).min(n.ln())).collect(),
             behaviour_values: (0..steps).map(|_| rng.random_range(-1.0..1.0)).collect(),
             episodes,
+            prev_action: None,
+            prev_reward: 0.0,
+            initial_state: vec![0.0; cfg.state_size()],
+        };
+        if rng.random_bool(0.7) {
+            chunk.prev_action = Some(rng.random_range(0..cfg.num_actions as u8));
+            chunk.prev_reward = rng.random_range(0.0..1.0);
+            chunk.initial_state.iter_mut().for_each(|h| *h = rng.random_range(-1.0..1.0));
         }
+        chunk
     }
 }
 
@@ -837,6 +1010,114 @@ mod tests {
 
     fn cfg() -> PolicyConfig {
         PolicyConfig::tiny(PolicyVariant::Ours)
+    }
+
+    fn gru_cfg() -> PolicyConfig {
+        PolicyConfig { core: cogmap_models::nets::Core::Gru { hidden: 5 }, prev_action: true, ..cfg() }
+    }
+
+    fn either(gru: bool) -> PolicyConfig {
+        if gru { gru_cfg() } else { cfg() }
+    }
+
+    #[test]
+    fn recurrent_chunks_round_trip_with_their_state_and_context() {
+        let g = gru_cfg();
+        for seed in 0..8 {
+            let c = Chunk::synthetic(&g, 4, seed);
+            c.validate(&g, 8).unwrap();
+            assert_eq!(c.initial_state.len(), 5);
+            let bytes = c.encode().unwrap();
+            assert_eq!(bytes.len(), c.encoded_len());
+            assert_eq!(Chunk::decode(&bytes).unwrap(), c);
+            assert_eq!(
+                c.validate(&cfg(), 8),
+                Err(ChunkError::StateSize { expected: 0, found: 5 }),
+                "a recurrent chunk is not a feedforward policy's"
+            );
+        }
+        let starts: Vec<bool> = (0..16).map(|s| Chunk::synthetic(&g, 2, s).prev_action.is_none()).collect();
+        assert!(starts.contains(&true) && starts.contains(&false), "synthetic chunks cover both starts");
+        let mut c = Chunk::synthetic(&g, 3, 1);
+        c.prev_action = Some(2);
+        c.prev_reward = 0.25;
+        c.initial_state[4] = f32::NAN;
+        assert!(
+            matches!(c.validate(&g, 8), Err(ChunkError::NonFinite { field, index: 4, .. }) if field == "initial_state")
+        );
+        c.initial_state[4] = 0.0;
+        c.prev_action = Some(6);
+        assert!(matches!(c.validate(&g, 8), Err(ChunkError::ActionOutOfRange { action: 6, .. })));
+        c.prev_action = None;
+        assert_eq!(c.validate(&g, 8), Err(ChunkError::RewardAtStart(0.25)));
+        assert_eq!(c.encode(), Err(ChunkError::RewardAtStart(0.25)));
+        c.prev_reward = f32::NAN;
+        c.prev_action = Some(1);
+        assert!(matches!(c.validate(&g, 8), Err(ChunkError::NonFinite { field, .. }) if field == "prev_reward"));
+        // A start flag with an action byte: structurally refused.
+        let c = Chunk { prev_action: None, prev_reward: 0.0, ..Chunk::synthetic(&g, 3, 2) };
+        let bytes = c.encode().unwrap();
+        let plane_bytes: usize = c.planes.iter().map(|p| 4 * p.data.len()).sum();
+        let desc: usize = c.planes.iter().map(|p| 9 + p.name.len()).sum();
+        let at = PREFIX + desc + plane_bytes + 14 * 3;
+        assert_eq!(bytes[at], 1, "the start flag");
+        let mut bad = bytes[..bytes.len() - 8].to_vec();
+        bad[at + 1] = 3;
+        let sum = xxh64(&bad, 0);
+        bad.extend_from_slice(&sum.to_le_bytes());
+        assert_eq!(Chunk::decode(&bad), Err(ChunkError::BadFlag { field: "prev_action", index: 0, value: 3 }));
+    }
+
+    #[test]
+    fn stacking_carries_states_starts_previous_inputs_and_truncations() {
+        let g = gru_cfg();
+        let mut a = Chunk::synthetic(&g, 3, 30);
+        a.dones = vec![false, true, false];
+        a.episodes = vec![EpisodeSummary { episode_return: 0.0, length: 9, success: false, min_steps: 3 }];
+        a.prev_action = Some(4);
+        a.prev_reward = 0.5;
+        let mut b = Chunk::synthetic(&g, 3, 31);
+        b.dones = vec![true, false, true];
+        b.episodes = vec![
+            EpisodeSummary { episode_return: 1.0, length: 4, success: true, min_steps: 3 },
+            EpisodeSummary { episode_return: 0.0, length: 5, success: false, min_steps: 3 },
+        ];
+        b.prev_action = None;
+        b.prev_reward = 0.0;
+        b.initial_state = vec![0.0; 5];
+        let batch = ChunkBatch::stack(&[&a, &b]).unwrap();
+        assert_eq!(batch.state_size, 5);
+        assert_eq!(&batch.initial_state[..5], a.initial_state.as_slice());
+        assert_eq!(batch.initial_state(&Device::Cpu).unwrap().dims(), [2, 5]);
+        // Rows t * 2 + e over the 4 observations.
+        assert_eq!(batch.starts, [false, true, false, true, true, false, false, true]);
+        let pa = |c: &Chunk, s: usize| Some(u32::from(c.actions[s]));
+        assert_eq!(batch.prev_actions, [Some(4), None, pa(&a, 0), None, None, pa(&b, 1), pa(&a, 2), None]);
+        assert_eq!(batch.prev_rewards[0], 0.5);
+        assert_eq!(batch.prev_rewards[5], b.rewards[1]);
+        assert_eq!((batch.prev_rewards[1], batch.prev_rewards[4]), (0.0, 0.0));
+        assert_eq!(batch.truncated, [false, false, true, false, false, true]);
+        let p = batch.prev_inputs();
+        assert_eq!((p.actions.len(), p.rewards.len()), (8, 8));
+        assert!(ChunkBatch::stack(&[&a, &Chunk::synthetic(&cfg(), 3, 1)]).is_err(), "state sizes differ");
+        let mut lying = b.clone();
+        lying.episodes.pop();
+        assert!(ChunkBatch::stack(&[&lying]).is_err(), "a done without its summary");
+        // The builder records what step 0 started from.
+        let mut builder = ChunkBuilder::new(&g, 2);
+        assert!(matches!(builder.begin(None, &[0.0; 3]), Err(ChunkError::StateSize { expected: 5, found: 3 })));
+        builder.begin(Some((2, 0.75)), &a.initial_state).unwrap();
+        let obs: Vec<Vec<f32>> = a.planes.iter().map(|p| p.data[..p.obs_len()].to_vec()).collect();
+        builder.push(&obs, 1, 0.0, -1.0, 0.0, None).unwrap();
+        assert!(builder.begin(None, &a.initial_state).is_err(), "only before the first step");
+        builder.push(&obs, 1, 0.0, -1.0, 0.0, None).unwrap();
+        let c = builder.finish(&obs, ChunkHeader::default()).unwrap();
+        assert_eq!((c.prev_action, c.prev_reward, &c.initial_state), (Some(2), 0.75, &a.initial_state));
+        c.validate(&g, 2).unwrap();
+        builder.push(&obs, 1, 0.0, -1.0, 0.0, None).unwrap();
+        builder.push(&obs, 1, 0.0, -1.0, 0.0, None).unwrap();
+        let d = builder.finish(&obs, ChunkHeader::default()).unwrap();
+        assert_eq!((d.prev_action, d.initial_state.clone()), (None, vec![0.0; 5]), "the next chunk starts afresh");
     }
 
     #[test]
@@ -860,8 +1141,8 @@ mod tests {
         bad[0] = b'X';
         assert!(matches!(Chunk::decode(&bad), Err(ChunkError::BadMagic { .. })));
         let mut bad = bytes.clone();
-        bad[4] = 2;
-        assert_eq!(Chunk::decode(&bad), Err(ChunkError::UnsupportedVersion { found: 2 }));
+        bad[4] = 1;
+        assert_eq!(Chunk::decode(&bad), Err(ChunkError::UnsupportedVersion { found: 1 }));
         let mut bad = bytes.clone();
         let last_data = bytes.len() - 9;
         bad[last_data] ^= 0x10;
@@ -1008,9 +1289,10 @@ mod tests {
 
         #[test]
         fn random_bytes_after_a_valid_prefix_are_refused(
-            cut in 0usize..200, tail in proptest::collection::vec(any::<u8>(), 0..4096), seed in 0u64..1000
+            cut in 0usize..200, tail in proptest::collection::vec(any::<u8>(), 0..4096), seed in 0u64..1000,
+            gru in any::<bool>(),
         ) {
-            let bytes = Chunk::synthetic(&cfg(), 2, seed).encode().unwrap();
+            let bytes = Chunk::synthetic(&either(gru), 2, seed).encode().unwrap();
             let mut mixed = bytes[..cut.min(bytes.len())].to_vec();
             mixed.extend_from_slice(&tail);
             prop_assume!(mixed != bytes);
@@ -1018,8 +1300,10 @@ mod tests {
         }
 
         #[test]
-        fn truncations_and_bit_flips_are_refused(seed in 0u64..1000, steps in 1usize..8, at in any::<prop::sample::Index>(), bit in 0u8..8) {
-            let bytes = Chunk::synthetic(&cfg(), steps, seed).encode().unwrap();
+        fn truncations_and_bit_flips_are_refused(
+            seed in 0u64..1000, steps in 1usize..8, at in any::<prop::sample::Index>(), bit in 0u8..8, gru in any::<bool>(),
+        ) {
+            let bytes = Chunk::synthetic(&either(gru), steps, seed).encode().unwrap();
             let cut = at.index(bytes.len());
             prop_assert!(Chunk::decode(&bytes[..cut]).is_err());
             let mut flipped = bytes.clone();
@@ -1032,8 +1316,9 @@ mod tests {
             seed in 0u64..1_000_000, steps in 1usize..12,
             header in any::<(u64, u64, u64, u64, u64)>(),
             reward in proptest::num::f32::ANY,
+            gru in any::<bool>(),
         ) {
-            let mut c = Chunk::synthetic(&cfg(), steps, seed);
+            let mut c = Chunk::synthetic(&either(gru), steps, seed);
             c.header = ChunkHeader { actor_id: header.0, incarnation: header.1, sequence: header.2, env_id: header.3, weight_version: header.4 };
             c.rewards[0] = reward;
             let bytes = c.encode().unwrap();

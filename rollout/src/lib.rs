@@ -12,4 +12,4 @@ pub mod replica;
 pub use chunk::{Chunk, ChunkBatch, ChunkBuilder, ChunkError, ChunkHeader, EpisodeSummary, Plane};
 pub use eval::{EvalConfig, EvalPolicy, EvalReport, evaluate, evaluate_with};
 pub use predicted::{PredictError, Predictor, PredictorPaths};
-pub use replica::{PolicyReplica, ReplicaError, WeightsSnapshot};
+pub use replica::{PolicyMemory, PolicyReplica, ReplicaError, WeightsSnapshot};

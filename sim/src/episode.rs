@@ -441,6 +441,7 @@ pub struct Env {
     started: bool,
     steps: u32,
     ret: f32,
+    last_reward: f32,
     start_distance: u32,
     done: bool,
     success: bool,
@@ -499,6 +500,7 @@ impl Env {
             started: false,
             steps: 0,
             ret: 0.0,
+            last_reward: 0.0,
             start_distance: 0,
             done: true,
             success: false,
@@ -586,6 +588,7 @@ impl Env {
             self.done = true;
         }
         self.ret += reward;
+        self.last_reward = reward;
         StepResult { reward, done: self.done, success: self.success, collision }
     }
 
@@ -607,6 +610,12 @@ impl Env {
     /// Steps taken in the episode.
     pub fn steps(&self) -> u32 {
         self.steps
+    }
+
+    /// The reward of the episode's last step (0 before its first), what a policy with memory sees
+    /// as its previous reward.
+    pub fn last_reward(&self) -> f32 {
+        if self.steps == 0 { 0.0 } else { self.last_reward }
     }
 
     /// The current episode number (0 for the first).

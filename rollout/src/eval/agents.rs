@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use super::{Agent, EvalError};
 use crate::obs::{PlaneSpec, batch_input, ground_truth};
 use crate::predicted::Predictor;
+use crate::replica::PolicyMemory;
 
 /// One seeded random stream per episode id, so that what an episode draws does not depend on
 /// which other episodes share its batches.
@@ -62,7 +63,10 @@ impl Agent for OracleAgent {
     }
 }
 
-/// The A3C policy network on ground-truth planes, or on those `predictor` makes.
+/// The A3C policy network on ground-truth planes, or on those `predictor` makes. A policy with
+/// memory keeps it per episode id, from a zero state at each episode's first step (an
+/// environment that has taken no step), with the previous action it chose and the reward the
+/// environment gave for it.
 pub struct NetworkAgent<'a> {
     /// The network.
     pub model: &'a Model<Policy>,
@@ -74,6 +78,21 @@ pub struct NetworkAgent<'a> {
     pub predictor: Option<&'a Predictor>,
     /// `Some`: actions drawn from the softmax with these streams; `None`: the arg-max.
     pub sampling: Option<Streams>,
+    memory: PolicyMemory,
+    chosen: Vec<u32>,
+}
+
+impl<'a> NetworkAgent<'a> {
+    /// The agent of `model` (shaped by `config`), greedy without `sampling`.
+    pub fn new(
+        model: &'a Model<Policy>,
+        config: &'a PolicyConfig,
+        planes: &'a PlaneSpec,
+        predictor: Option<&'a Predictor>,
+        sampling: Option<Streams>,
+    ) -> Self {
+        Self { model, config, planes, predictor, sampling, memory: PolicyMemory::new(config, 0), chosen: Vec::new() }
+    }
 }
 
 impl NetworkAgent<'_> {
@@ -88,7 +107,18 @@ impl NetworkAgent<'_> {
 impl Agent for NetworkAgent<'_> {
     fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
         let obs = self.observe(envs)?;
-        let out = self.model.net.forward(&batch_input(self.config, &obs, &Device::Cpu)?)?;
+        let slots = ids.iter().max().map_or(0, |m| m + 1);
+        self.memory.ensure(slots);
+        self.chosen.resize(self.chosen.len().max(slots), 0);
+        for (&i, env) in ids.iter().zip(envs) {
+            if env.steps() == 0 {
+                self.memory.reset(i);
+            } else {
+                self.memory.record(i, self.chosen[i], env.last_reward());
+            }
+        }
+        let input = batch_input(self.config, &obs, &Device::Cpu)?;
+        let out = self.memory.step(&self.model.net, &input, ids)?;
         let picked: Vec<u32> = match &mut self.sampling {
             Some(streams) => {
                 let probs = candle_nn::ops::softmax(&out.logits, 1)?.to_vec2::<f32>()?;
@@ -99,6 +129,11 @@ impl Agent for NetworkAgent<'_> {
             }
             None => out.logits.argmax(1)?.to_vec1::<u32>()?,
         };
-        Ok(picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect())
+        let actions: Vec<Action> =
+            picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect();
+        for (&i, a) in ids.iter().zip(&actions) {
+            self.chosen[i] = a.index() as u32;
+        }
+        Ok(actions)
     }
 }

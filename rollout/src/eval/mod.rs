@@ -190,7 +190,7 @@ pub fn evaluate_with(
 ) -> Result<(EvalReport, Vec<EpisodeRecord>), EvalError> {
     let specs = cfg.episodes(worlds.len());
     let streams = || Streams::new(specs.iter().map(|s| mix(s.seed ^ 0x5EED)));
-    let network = |model, sampling| NetworkAgent { model, config: policy_cfg, planes: &cfg.obs, predictor, sampling };
+    let network = |model, sampling| NetworkAgent::new(model, policy_cfg, &cfg.obs, predictor, sampling);
     let mut agent: Box<dyn Agent + '_> = match policy {
         EvalPolicy::Greedy(model) => Box::new(network(model, None)),
         EvalPolicy::Sampled(model) => Box::new(network(model, Some(streams()))),

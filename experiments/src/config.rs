@@ -221,6 +221,40 @@ mod tests {
         );
     }
 
+    /// The policy's core is chosen from the command line; a run config without the keys (written
+    /// before they existed) is the feedforward policy with timeouts bootstrapped.
+    #[test]
+    fn the_policy_core_and_timeout_bootstrapping_are_config_keys() {
+        use cogmap_models::nets::Core;
+        let text = to_toml(&Preset::by_name("quick").unwrap()).unwrap();
+        for key in
+            ["[learner.policy.core]", "kind = \"feedforward\"", "prev_action = false", "bootstrap_timeouts = true"]
+        {
+            assert!(text.contains(key), "{key} missing from\n{text}");
+        }
+        let sets = [
+            set("learner.policy.core.kind=gru"),
+            set("learner.policy.core.hidden=64"),
+            set("learner.policy.prev_action=true"),
+            set("learner.bootstrap_timeouts=false"),
+        ];
+        let p = resolve(&Source::Preset("quick".into()), &sets).unwrap();
+        assert_eq!(p.learner.policy.core, Core::Gru { hidden: 64 });
+        assert!(p.learner.policy.prev_action && !p.learner.bootstrap_timeouts);
+        assert!(resolve(&Source::Preset("quick".into()), &sets[..1]).is_err(), "a GRU needs its size");
+        let e = err(&Source::Preset("quick".into()), &["learner.policy.core.kind=lstm"]);
+        assert!(e.contains("learner.policy.core"), "{e}");
+        let mut old = to_table(&Preset::by_name("quick").unwrap()).unwrap();
+        let learner = old.get_mut("learner").and_then(|l| l.as_table_mut()).unwrap();
+        learner.remove("bootstrap_timeouts");
+        let policy = learner.get_mut("policy").and_then(|l| l.as_table_mut()).unwrap();
+        for k in ["core", "prev_action", "prev_reward"] {
+            policy.remove(k);
+        }
+        let p: Preset = resolve_table(old, &[]).unwrap();
+        assert_eq!(p, Preset::by_name("quick").unwrap());
+    }
+
     #[test]
     fn bad_keys_types_and_ranges_are_refused_by_name() {
         let tiny = Source::Preset("tiny".into());

@@ -137,3 +137,39 @@ impl Agent for NetworkAgent<'_> {
         Ok(actions)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::{EvalConfig, Harness, Lockstep, load_houses};
+    use cogmap_models::nets::{Core, PolicyVariant};
+    use cogmap_sim::procgen::Split;
+
+    /// A recurrent agent keeps its memory by episode id, not by batch position, and starts every
+    /// episode afresh: lockstep groupings and a second run with the same agent change nothing.
+    #[test]
+    fn a_recurrent_agent_keeps_its_memory_per_episode() {
+        let worlds = load_houses(Split::Val, 1, 2).unwrap();
+        let pc = PolicyConfig {
+            core: Core::Gru { hidden: 8 },
+            prev_action: true,
+            prev_reward: true,
+            ..PolicyConfig::tiny(PolicyVariant::Ours)
+        };
+        let ec = EvalConfig { episodes_per_house: 3, max_steps: 30, seed: 9, ..EvalConfig::default() };
+        let model = Model::<Policy>::new(&pc, 4, &Device::Cpu).unwrap();
+        let specs = ec.episodes(worlds.len());
+        let per_world = ec.harness(&pc, &worlds);
+        let all = Harness { lockstep: Lockstep::All, ..per_world.clone() };
+        let streams = || Some(Streams::new(specs.iter().map(|s| s.seed)));
+        for sampling in [None, streams()] {
+            let mut agent = NetworkAgent::new(&model, &pc, &ec.obs, None, sampling.clone());
+            let a = per_world.run(&specs, &mut agent, &mut |_, _| {}).unwrap();
+            let mut other = NetworkAgent::new(&model, &pc, &ec.obs, None, sampling.clone());
+            assert_eq!(all.run(&specs, &mut other, &mut |_, _| {}).unwrap(), a);
+            agent.sampling = sampling;
+            assert_eq!(per_world.run(&specs, &mut agent, &mut |_, _| {}).unwrap(), a, "episodes start afresh");
+            assert!(a.iter().all(|r| r.length <= 30));
+        }
+    }
+}

@@ -299,6 +299,14 @@ pub enum ChunkError {
         /// Values in the chunk.
         found: usize,
     },
+    /// The action before step 0 is one the policy does not have.
+    #[error("previous action {action} is out of range for {num_actions} actions")]
+    PrevActionOutOfRange {
+        /// The action.
+        action: u8,
+        /// Actions of the policy.
+        num_actions: usize,
+    },
     /// A reward before step 0 although step 0 starts an episode.
     #[error("chunk starts an episode at step 0 but has a previous reward {0}")]
     RewardAtStart(f32),
@@ -367,7 +375,7 @@ impl Chunk {
         }
         check_finite("initial_state", &self.initial_state)?;
         if let Some(action) = self.prev_action.filter(|a| usize::from(*a) >= cfg.num_actions) {
-            return Err(ChunkError::ActionOutOfRange { index: usize::MAX, action, num_actions: cfg.num_actions });
+            return Err(ChunkError::PrevActionOutOfRange { action, num_actions: cfg.num_actions });
         }
         check_finite("prev_reward", &[self.prev_reward])?;
         if self.prev_action.is_none() && self.prev_reward.to_bits() != 0 {
@@ -1047,7 +1055,7 @@ mod tests {
         );
         c.initial_state[4] = 0.0;
         c.prev_action = Some(6);
-        assert!(matches!(c.validate(&g, 8), Err(ChunkError::ActionOutOfRange { action: 6, .. })));
+        assert_eq!(c.validate(&g, 8), Err(ChunkError::PrevActionOutOfRange { action: 6, num_actions: 6 }));
         c.prev_action = None;
         assert_eq!(c.validate(&g, 8), Err(ChunkError::RewardAtStart(0.25)));
         assert_eq!(c.encode(), Err(ChunkError::RewardAtStart(0.25)));

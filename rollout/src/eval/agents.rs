@@ -11,6 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use super::{Agent, EvalError};
 use crate::obs::{PlaneSpec, batch_input, ground_truth};
 use crate::predicted::Predictor;
+use crate::replica::PolicyMemory;
 
 /// One seeded random stream per episode id, so that what an episode draws does not depend on
 /// which other episodes share its batches.
@@ -62,7 +63,10 @@ impl Agent for OracleAgent {
     }
 }
 
-/// The A3C policy network on ground-truth planes, or on those `predictor` makes.
+/// The A3C policy network on ground-truth planes, or on those `predictor` makes. A policy with
+/// memory keeps it per episode id, from a zero state at each episode's first step (an
+/// environment that has taken no step), with the previous action it chose and the reward the
+/// environment gave for it.
 pub struct NetworkAgent<'a> {
     /// The network.
     pub model: &'a Model<Policy>,
@@ -74,6 +78,21 @@ pub struct NetworkAgent<'a> {
     pub predictor: Option<&'a Predictor>,
     /// `Some`: actions drawn from the softmax with these streams; `None`: the arg-max.
     pub sampling: Option<Streams>,
+    memory: PolicyMemory,
+    chosen: Vec<u32>,
+}
+
+impl<'a> NetworkAgent<'a> {
+    /// The agent of `model` (shaped by `config`), greedy without `sampling`.
+    pub fn new(
+        model: &'a Model<Policy>,
+        config: &'a PolicyConfig,
+        planes: &'a PlaneSpec,
+        predictor: Option<&'a Predictor>,
+        sampling: Option<Streams>,
+    ) -> Self {
+        Self { model, config, planes, predictor, sampling, memory: PolicyMemory::new(config, 0), chosen: Vec::new() }
+    }
 }
 
 impl NetworkAgent<'_> {
@@ -88,7 +107,18 @@ impl NetworkAgent<'_> {
 impl Agent for NetworkAgent<'_> {
     fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
         let obs = self.observe(envs)?;
-        let out = self.model.net.forward(&batch_input(self.config, &obs, &Device::Cpu)?)?;
+        let slots = ids.iter().max().map_or(0, |m| m + 1);
+        self.memory.ensure(slots);
+        self.chosen.resize(self.chosen.len().max(slots), 0);
+        for (&i, env) in ids.iter().zip(envs) {
+            if env.steps() == 0 {
+                self.memory.reset(i);
+            } else {
+                self.memory.record(i, self.chosen[i], env.last_reward());
+            }
+        }
+        let input = batch_input(self.config, &obs, &Device::Cpu)?;
+        let out = self.memory.step(&self.model.net, &input, ids)?;
         let picked: Vec<u32> = match &mut self.sampling {
             Some(streams) => {
                 let probs = candle_nn::ops::softmax(&out.logits, 1)?.to_vec2::<f32>()?;
@@ -99,6 +129,47 @@ impl Agent for NetworkAgent<'_> {
             }
             None => out.logits.argmax(1)?.to_vec1::<u32>()?,
         };
-        Ok(picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect())
+        let actions: Vec<Action> =
+            picked.into_iter().map(|a| Action::from_index(a).unwrap_or(Action::RotateLeft)).collect();
+        for (&i, a) in ids.iter().zip(&actions) {
+            self.chosen[i] = a.index() as u32;
+        }
+        Ok(actions)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::{EvalConfig, Harness, Lockstep, load_houses};
+    use cogmap_models::nets::{Core, PolicyVariant};
+    use cogmap_sim::procgen::Split;
+
+    /// A recurrent agent keeps its memory by episode id, not by batch position, and starts every
+    /// episode afresh: lockstep groupings and a second run with the same agent change nothing.
+    #[test]
+    fn a_recurrent_agent_keeps_its_memory_per_episode() {
+        let worlds = load_houses(Split::Val, 1, 2).unwrap();
+        let pc = PolicyConfig {
+            core: Core::Gru { hidden: 8 },
+            prev_action: true,
+            prev_reward: true,
+            ..PolicyConfig::tiny(PolicyVariant::Ours)
+        };
+        let ec = EvalConfig { episodes_per_house: 3, max_steps: 30, seed: 9, ..EvalConfig::default() };
+        let model = Model::<Policy>::new(&pc, 4, &Device::Cpu).unwrap();
+        let specs = ec.episodes(worlds.len());
+        let per_world = ec.harness(&pc, &worlds);
+        let all = Harness { lockstep: Lockstep::All, ..per_world.clone() };
+        let streams = || Some(Streams::new(specs.iter().map(|s| s.seed)));
+        for sampling in [None, streams()] {
+            let mut agent = NetworkAgent::new(&model, &pc, &ec.obs, None, sampling.clone());
+            let a = per_world.run(&specs, &mut agent, &mut |_, _| {}).unwrap();
+            let mut other = NetworkAgent::new(&model, &pc, &ec.obs, None, sampling.clone());
+            assert_eq!(all.run(&specs, &mut other, &mut |_, _| {}).unwrap(), a);
+            agent.sampling = sampling;
+            assert_eq!(per_world.run(&specs, &mut agent, &mut |_, _| {}).unwrap(), a, "episodes start afresh");
+            assert!(a.iter().all(|r| r.length <= 30));
+        }
     }
 }

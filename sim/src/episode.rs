@@ -15,6 +15,9 @@ use crate::nav::{AGENT_RADIUS, Action, NavGrid, Oracle, State};
 use crate::render::{Camera, Frame, Pose, Renderer};
 use crate::scene::Scene;
 
+mod start;
+pub use start::{DistanceLaw, StartDistances, StartRule, nearest_distance};
+
 /// The number of goal states of a target under `GoalKind::BestViews` (the thesis's five).
 pub const BEST_VIEW_GOALS: usize = 5;
 /// The ObjectNav success radius in metres, from a cell centre to the object's footprint.
@@ -84,9 +87,11 @@ pub fn sample_poses(worlds: &[Arc<World>], count: usize, rng: &mut impl Rng) -> 
 pub struct EpisodeConfig {
     /// Steps after which an episode ends as a failure.
     pub max_steps: u32,
-    /// The minimal oracle distance (in actions) from the start to the nearest goal; relaxed to the
-    /// farthest reachable states when no state is that far.
+    /// The minimal oracle distance (in actions) from the start to the nearest goal under
+    /// [`StartRule::Hard`]; relaxed to the farthest reachable states when no state is that far.
     pub min_distance: u32,
+    /// How the start is drawn: cogmap's hard rule (the default) or the thesis-calibrated one.
+    pub start: StartRule,
     /// The constant k of eq. 3.5; `None` means 1 / (camera width * height), so that a reward is
     /// the fraction of the view the target covers.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -104,6 +109,7 @@ impl Default for EpisodeConfig {
         EpisodeConfig {
             max_steps: 1000,
             min_distance: 5,
+            start: StartRule::Hard,
             reward_scale: None,
             success_reward: 0.0,
             goal: GoalKind::BestViews,
@@ -460,6 +466,7 @@ impl Env {
         if !config.success_reward.is_finite() {
             return Err(EnvError::Config(format!("success_reward {} must be finite", config.success_reward)));
         }
+        config.start.validate().map_err(EnvError::Config)?;
         if let TargetSet::Only(only) = &config.targets {
             if only.is_empty() {
                 return Err(EnvError::Config("the target set is empty".into()));
@@ -508,18 +515,37 @@ impl Env {
     }
 
     /// Starts a new episode: the target is drawn uniformly among `config.targets` (a set of one
-    /// is fixed and draws nothing; `Any` and `Except` draw among the house's usable targets); the start is drawn uniformly among the free states at oracle distance at least
-    /// `max(min_distance, 1)` (or among the farthest reachable states if none is that far). Every
-    /// draw comes from the environment's seeded generator.
+    /// is fixed and draws nothing; `Any` and `Except` draw among the house's usable targets), then
+    /// the start by `config.start` (see [`StartRule`]). Every draw comes from the environment's
+    /// seeded generator.
     pub fn reset(&mut self) -> Result<(), EnvError> {
-        let world = self.world.clone();
-        let kind = self.config.goal;
-        let target = match &self.config.targets {
+        let target = self.draw_target()?;
+        let goals = self.world.goals(target, self.config.goal, &self.camera)?;
+        let reachable: Vec<(State, u32)> =
+            self.world.free.iter().filter_map(|&s| goals.oracle.distance(s).map(|d| (s, d))).collect();
+        let (start, d) = self
+            .config
+            .start
+            .draw(&reachable, self.config.min_distance, &mut self.rng)
+            .ok_or(EnvError::NoReachableStart(target))?;
+        self.column = self.world.candidates.iter().position(|&c| c == target).ok_or(EnvError::UnknownTarget(target))?;
+        self.goals = goals;
+        self.begin(start, d);
+        Ok(())
+    }
+
+    /// The next episode's target, drawn from `config.targets`.
+    fn draw_target(&mut self) -> Result<Category, EnvError> {
+        Ok(match &self.config.targets {
             TargetSet::Only(only) if only.len() == 1 => only[0],
             TargetSet::Only(only) => only[self.rng.random_range(0..only.len())],
             set => {
-                let targets: Vec<Category> =
-                    world.targets_for(kind, &self.camera).into_iter().filter(|&t| set.allows(t)).collect();
+                let targets: Vec<Category> = self
+                    .world
+                    .targets_for(self.config.goal, &self.camera)
+                    .into_iter()
+                    .filter(|&t| set.allows(t))
+                    .collect();
                 if targets.is_empty() {
                     return Err(if matches!(set, TargetSet::Any) {
                         EnvError::NoTargets
@@ -529,22 +555,11 @@ impl Env {
                 }
                 targets[self.rng.random_range(0..targets.len())]
             }
-        };
-        let goals = world.goals(target, kind, &self.camera)?;
-        let distances: Vec<(State, u32)> =
-            world.free.iter().filter_map(|&s| goals.oracle.distance(s).map(|d| (s, d))).collect();
-        let far = self.config.min_distance.max(1);
-        let mut pool: Vec<(State, u32)> = distances.iter().copied().filter(|&(_, d)| d >= far).collect();
-        if pool.is_empty() {
-            let max = distances.iter().map(|&(_, d)| d).max().unwrap_or(0);
-            if max == 0 {
-                return Err(EnvError::NoReachableStart(target));
-            }
-            pool = distances.into_iter().filter(|&(_, d)| d == max).collect();
-        }
-        let (start, d) = pool[self.rng.random_range(0..pool.len())];
-        self.column = world.candidates.iter().position(|&c| c == target).ok_or(EnvError::UnknownTarget(target))?;
-        self.goals = goals;
+        })
+    }
+
+    /// Puts the agent at `start` (oracle distance `d`) and clears the episode's counters.
+    fn begin(&mut self, start: State, d: u32) {
         if self.started {
             self.episode += 1;
         }
@@ -557,7 +572,6 @@ impl Env {
         self.ret = 0.0;
         self.done = false;
         self.success = false;
-        Ok(())
     }
 
     fn count(&self, s: State) -> u32 {
@@ -868,6 +882,70 @@ mod tests {
             assert_eq!(env.episode_min_steps(), far);
             env.reset().unwrap();
         }
+    }
+
+    fn calibrated(law: DistanceLaw, parameter: f64, max_distance: u32) -> EpisodeConfig {
+        EpisodeConfig {
+            start: StartRule::ThesisCalibrated(StartDistances { law, parameter, max_distance }),
+            targets: TargetSet::fixed(Category::Bed),
+            ..EpisodeConfig::default()
+        }
+    }
+
+    #[test]
+    fn calibrated_starts_follow_their_law_seeded() {
+        let (world, camera) = synthetic_world(true);
+        let cfg = calibrated(DistanceLaw::Geometric, 0.5, 6);
+        let starts = |seed| {
+            let mut env = Env::new(world.clone(), camera, cfg.clone(), seed).unwrap();
+            let mut out = Vec::new();
+            for _ in 0..400 {
+                let (s, d) = (env.state(), env.episode_min_steps());
+                assert_eq!(env.goals().oracle.distance(s), Some(d));
+                assert!((1..=6).contains(&d), "{d}");
+                out.push((s, d));
+                env.reset().unwrap();
+            }
+            out
+        };
+        let a = starts(4);
+        assert_eq!(a, starts(4), "seeded");
+        assert_ne!(a, starts(5));
+        // P(1) = 32/63, P(6) = 1/63: about 203 and 6 of 400
+        let at = |d| a.iter().filter(|x| x.1 == d).count();
+        assert!(
+            (160..250).contains(&at(1)) && at(6) < 20 && at(1) > at(2) && at(2) > at(3),
+            "{:?}",
+            (1..=6).map(at).collect::<Vec<_>>()
+        );
+        // min_distance does not bound the calibrated rule
+        assert!(at(1) > 0 && cfg.min_distance == 5);
+    }
+
+    #[test]
+    fn calibrated_starts_beyond_the_house_fall_back_to_the_farthest() {
+        let (world, camera) = synthetic_world(true);
+        let mut env = Env::new(world.clone(), camera, calibrated(DistanceLaw::Geometric, 1.0, 100_000), 2).unwrap();
+        let far = world.nav().free_states().filter_map(|s| env.goals().oracle.distance(s)).max().unwrap();
+        assert!(far < 1000);
+        let mut farthest = 0;
+        for _ in 0..50 {
+            let d = env.episode_min_steps();
+            assert!((1..=far).contains(&d));
+            farthest += usize::from(d == far);
+            env.reset().unwrap();
+        }
+        assert!(farthest > 45, "nearly every draw is beyond the house: {farthest}");
+        let bad = Env::new(world, camera, calibrated(DistanceLaw::Geometric, 2.0, 10), 0);
+        assert!(matches!(bad, Err(EnvError::Config(m)) if m.contains("parameter")));
+    }
+
+    #[test]
+    fn configs_without_a_start_rule_read_as_hard() {
+        let old = r#"{"max_steps":100,"min_distance":5,"success_reward":1.0,"goal":"best_views","targets":"any"}"#;
+        let cfg: EpisodeConfig = serde_json::from_str(old).unwrap();
+        assert_eq!(cfg.start, StartRule::Hard);
+        assert_eq!(cfg, EpisodeConfig { max_steps: 100, success_reward: 1.0, ..EpisodeConfig::default() });
     }
 
     #[test]

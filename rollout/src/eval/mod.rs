@@ -16,7 +16,7 @@ use cogmap_sim::seed::splitmix64 as mix;
 use std::sync::Arc;
 
 use cogmap_models::nets::{Model, Policy, PolicyConfig};
-use cogmap_sim::episode::{EnvError, EpisodeConfig, GoalKind, TargetSet, World};
+use cogmap_sim::episode::{EnvError, EpisodeConfig, GoalKind, StartRule, TargetSet, World};
 use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
 use cogmap_sim::render::Camera;
 use serde::{Deserialize, Serialize};
@@ -36,8 +36,11 @@ pub struct EvalConfig {
     pub episodes_per_house: usize,
     /// Steps after which an episode fails (the thesis's 1000).
     pub max_steps: u32,
-    /// Minimal oracle distance of the starts.
+    /// Minimal oracle distance of the starts under [`StartRule::Hard`].
     pub min_distance: u32,
+    /// How the starts are drawn: cogmap's hard protocol or the thesis-calibrated one.
+    #[serde(default)]
+    pub start: StartRule,
     /// Seed of the episodes (starts, targets) and of the random policy.
     pub seed: u64,
     /// How the ground-truth planes are made.
@@ -63,6 +66,7 @@ impl Default for EvalConfig {
             episodes_per_house: 10,
             max_steps: 1000,
             min_distance: 5,
+            start: StartRule::Hard,
             seed: 0,
             obs: PlaneSpec::default(),
             goal: GoalKind::BestViews,
@@ -93,6 +97,7 @@ impl EvalConfig {
             episode: EpisodeConfig {
                 max_steps: self.max_steps,
                 min_distance: self.min_distance,
+                start: self.start,
                 goal: self.goal,
                 targets: self.targets.clone(),
                 ..EpisodeConfig::default()

@@ -3,6 +3,7 @@
 mod actor;
 mod args;
 mod bench;
+mod calibrate;
 mod config;
 mod dataset;
 mod learner;
@@ -48,6 +49,8 @@ enum Command {
     Actor(actor::ActorArgs),
     /// Start a learner and actors on this host, train, evaluate on new houses, write a summary.
     Train(train::TrainArgs),
+    /// Choose the thesis-calibrated start law on validation houses and check it on test houses.
+    CalibrateStarts(calibrate::CalibrateArgs),
     /// List the training presets, or print one as a run config (TOML).
     Presets(config::PresetsArgs),
 }
@@ -98,6 +101,7 @@ fn run() -> anyhow::Result<()> {
         Command::Actor(args) => actor::run_actor(args),
         Command::Train(args) => train::run_train(args),
         Command::Presets(args) => config::run_presets(args),
+        Command::CalibrateStarts(args) => calibrate::run(args),
     }
 }
 

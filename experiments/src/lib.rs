@@ -4,6 +4,7 @@
 //! process shares. The roles themselves live in their crates; this one only arranges them.
 
 pub mod bench;
+pub mod calibrate;
 pub mod config;
 pub mod error;
 pub mod preset;

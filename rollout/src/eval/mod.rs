@@ -417,6 +417,24 @@ mod tests {
         assert_eq!(steps, want, "one call per lockstep step");
     }
 
+    #[test]
+    fn the_calibrated_protocol_starts_nearer_with_the_same_targets() {
+        let worlds = load_houses(Split::Val, 0, 2).unwrap();
+        let (pc, hard) = cfg();
+        let near = EvalConfig { start: StartRule::THESIS, ..hard.clone() };
+        let (h, hrecs) = evaluate(&EvalPolicy::Oracle, &pc, &worlds, &hard).unwrap();
+        let (n, nrecs) = evaluate(&EvalPolicy::Oracle, &pc, &worlds, &near).unwrap();
+        assert!(hrecs.iter().all(|r| r.min_steps >= hard.min_distance));
+        assert!(nrecs.iter().all(|r| r.min_steps >= 1));
+        assert!(n.average_min_steps < h.average_min_steps, "{} against {}", n.average_min_steps, h.average_min_steps);
+        let targets = |recs: &[EpisodeRecord]| recs.iter().map(|r| r.target).collect::<Vec<_>>();
+        assert_eq!(targets(&hrecs), targets(&nrecs), "the start rule draws after the target");
+        assert_eq!(
+            evaluate(&EvalPolicy::Random, &pc, &worlds, &near).unwrap(),
+            evaluate(&EvalPolicy::Random, &pc, &worlds, &near).unwrap()
+        );
+    }
+
     /// The figures of the harness this one replaced, for the same seeds (random successes make the
     /// SPL sum order-sensitive, so it pins the summation order too).
     #[test]

@@ -111,7 +111,8 @@ pub struct StartDistances {
 impl StartDistances {
     /// The law `cogmap calibrate-starts` chose on the validation houses (see
     /// docs/experiments/eval-protocols.md).
-    pub const THESIS: StartDistances = StartDistances { law: DistanceLaw::Geometric, parameter: 0.8, max_distance: 60 };
+    pub const THESIS: StartDistances =
+        StartDistances { law: DistanceLaw::Geometric, parameter: 0.56, max_distance: 30 };
 
     /// Refuses parameters that give no distribution.
     pub fn validate(&self) -> Result<(), String> {

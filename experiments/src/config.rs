@@ -193,6 +193,37 @@ mod tests {
     }
 
     #[test]
+    fn presets_evaluate_under_both_protocols_and_old_configs_under_the_hard_one() {
+        use crate::preset::{EvalProtocol, FINAL_EVAL_MAX_STEPS};
+        use cogmap_sim::episode::StartRule;
+        let quick = Preset::by_name("quick").unwrap();
+        assert_eq!(quick.protocols, EvalProtocol::both(FINAL_EVAL_MAX_STEPS));
+        let names: Vec<String> = quick.final_protocols().into_iter().map(|p| p.name).collect();
+        assert_eq!(names, ["hard", "thesis_calibrated"]);
+        assert_eq!(quick.protocols[1].start, StartRule::THESIS);
+        assert!(quick.eval.max_steps < FINAL_EVAL_MAX_STEPS, "the periodic evaluation stays short");
+        assert!(Preset::by_name("thesis-s2-gt").unwrap().protocols.iter().all(|p| p.max_steps == 1000));
+        // a config written before protocols existed: one hard protocol with eval's step limit
+        let mut table = to_table(&quick).unwrap();
+        table.remove("protocols");
+        let old: Preset = resolve_table(table, &[]).unwrap();
+        let hard = old.final_protocols();
+        assert_eq!((hard.len(), hard[0].start, hard[0].max_steps), (1, StartRule::Hard, quick.eval.max_steps));
+        let tiny = Source::Preset("tiny".into());
+        let e = err(&tiny, &["protocols=[{name = \"a\", start = \"hard\", max_steps = 0}]"]);
+        assert!(e.contains("protocols[0].max_steps"), "{e}");
+        let e =
+            err(&tiny, &["eval.start={thesis_calibrated = {law = \"geometric\", parameter = 3.0, max_distance = 5}}"]);
+        assert!(e.contains("eval.start") && e.contains("parameter"), "{e}");
+        let p = resolve(
+            &tiny,
+            &[set("eval.start={thesis_calibrated = {law = \"power_law\", parameter = 2.0, max_distance = 9}}")],
+        )
+        .unwrap();
+        assert_eq!(p.eval.start.name(), "thesis_calibrated");
+    }
+
+    #[test]
     fn f32_values_keep_their_short_form() {
         let text = to_toml(&Preset::by_name("quick").unwrap()).unwrap();
         assert!(!text.contains("99999"), "{text}");

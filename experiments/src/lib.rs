@@ -11,10 +11,11 @@ pub mod preset;
 pub mod progress;
 mod roles;
 pub mod signals;
+pub mod tables;
 pub mod thesis;
 pub mod train;
 
 pub use config::{Set, Source};
 pub use error::{ExperimentError, Result};
-pub use preset::{EvalGroup, Preset, Representation};
+pub use preset::{EvalGroup, EvalProtocol, Preset, Representation};
 pub use train::{GroupReport, Summary, TrainOptions, Transport, run_train, train_once};

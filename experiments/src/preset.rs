@@ -5,7 +5,7 @@
 use cogmap_learner::LearnerConfig;
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_rollout::eval::EvalConfig;
-use cogmap_sim::episode::{EpisodeConfig, TargetSet};
+use cogmap_sim::episode::{EpisodeConfig, StartRule, TargetSet};
 use cogmap_sim::procgen::Split;
 use serde::{Deserialize, Serialize};
 
@@ -39,6 +39,34 @@ pub struct EvalGroup {
     /// The targets the episodes draw.
     pub targets: TargetSet,
 }
+
+/// A protocol of the evaluation after training: how the starts are drawn and how long an episode
+/// may be. Every evaluation group runs under every protocol.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalProtocol {
+    /// The protocol's name in the summary (`hard`, `thesis_calibrated`).
+    pub name: String,
+    /// How the starts are drawn (`Hard` keeps to `eval.min_distance`).
+    pub start: StartRule,
+    /// Steps after which an episode fails.
+    pub max_steps: u32,
+}
+
+impl EvalProtocol {
+    /// The two protocols every preset reports, with episodes of `max_steps`: cogmap's hard one
+    /// (starts anywhere at least `min_distance` away) and the thesis-calibrated one (starts as
+    /// near their goals as the thesis's, by its random policy; see `cogmap calibrate-starts`).
+    pub fn both(max_steps: u32) -> Vec<EvalProtocol> {
+        [StartRule::Hard, StartRule::THESIS]
+            .into_iter()
+            .map(|start| EvalProtocol { name: start.name().into(), start, max_steps })
+            .collect()
+    }
+}
+
+/// The thesis's step limit, which the evaluations after training use.
+pub const FINAL_EVAL_MAX_STEPS: u32 = 1000;
 
 /// Everything that shapes a training run: what `cogmap presets show NAME` prints and a run's
 /// `config.toml` holds. The learner and every actor of a run build the same one, from its name or
@@ -76,6 +104,11 @@ pub struct Preset {
     pub eval: EvalConfig,
     /// The evaluations after training; the first is the headline one.
     pub evals: Vec<EvalGroup>,
+    /// The protocols every group of `evals` runs under after training, the first being the
+    /// headline one (empty: one hard protocol with `eval`'s step limit, as configs written before
+    /// protocols existed meant).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub protocols: Vec<EvalProtocol>,
     /// What the policy is trained on; `Predicted` runs need the frozen networks.
     pub representation: Representation,
 }
@@ -133,6 +166,7 @@ impl Preset {
             actors: 1,
             eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },
             evals: vec![new_houses(5, 20)],
+            protocols: EvalProtocol::both(FINAL_EVAL_MAX_STEPS),
             representation: Representation::GroundTruth,
         }
     }
@@ -152,6 +186,7 @@ impl Preset {
             actors: 1,
             eval: EvalConfig { episodes_per_house: 10, max_steps: 40, ..q.eval },
             evals: vec![new_houses(1, 10)],
+            protocols: EvalProtocol::both(40),
             ..q
         }
     }
@@ -201,7 +236,32 @@ impl Preset {
                 return bad(&format!("evals[{i}]"), "houses and episodes_per_house must be at least 1");
             }
         }
+        self.eval.start.validate().map_err(|m| ExperimentError::Config { key: "eval.start".into(), message: m })?;
+        self.episode
+            .start
+            .validate()
+            .map_err(|m| ExperimentError::Config { key: "episode.start".into(), message: m })?;
+        for (i, p) in self.protocols.iter().enumerate() {
+            if p.max_steps == 0 {
+                return bad(&format!("protocols[{i}].max_steps"), "must be at least 1");
+            }
+            p.start
+                .validate()
+                .map_err(|m| ExperimentError::Config { key: format!("protocols[{i}].start"), message: m })?;
+            if self.protocols[..i].iter().any(|q| q.name == p.name) {
+                return bad(&format!("protocols[{i}].name"), "names a protocol twice");
+            }
+        }
         Ok(())
+    }
+
+    /// The protocols of the evaluation after training: `protocols`, or the hard protocol with
+    /// `eval`'s step limit when it is empty.
+    pub fn final_protocols(&self) -> Vec<EvalProtocol> {
+        if self.protocols.is_empty() {
+            return vec![EvalProtocol { name: "hard".into(), start: StartRule::Hard, max_steps: self.eval.max_steps }];
+        }
+        self.protocols.clone()
     }
 
     /// Refuses a preset that trains on predicted representations when the frozen networks

@@ -23,7 +23,7 @@ use cogmap_models::optim::LrSchedule;
 use cogmap_rollout::eval::{EvalConfig, EvalReport, load_houses};
 use cogmap_rollout::predicted::PredictorPaths;
 use cogmap_sim::category::Category;
-use cogmap_sim::episode::{EpisodeConfig, GoalKind, TargetSet};
+use cogmap_sim::episode::{EpisodeConfig, GoalKind, StartRule, TargetSet};
 use cogmap_sim::procgen::Split;
 use cogmap_sim::render::Camera;
 use rand::SeedableRng;
@@ -33,9 +33,9 @@ use serde::Serialize;
 
 use crate::config::{self, Set, Source};
 use crate::error::{Context, Result, bail};
-use crate::preset::{EvalGroup, Preset, Representation};
+use crate::preset::{EvalGroup, EvalProtocol, Preset, Representation};
 use crate::signals;
-use crate::train::{Summary, TrainOptions, train_once};
+use crate::train::{GroupReport, Summary, TrainOptions, train_once};
 
 /// Targets setting 1 trains on (the thesis's 6).
 pub const SETTING1_TARGETS: usize = 6;
@@ -188,6 +188,7 @@ fn full_base() -> Preset {
         seconds: 24 * 3600,
         eval: EvalConfig { episodes_per_house: 4, max_steps: EVAL_MAX_STEPS, ..quick.eval },
         evals: Vec::new(),
+        protocols: EvalProtocol::both(EVAL_MAX_STEPS),
         ..quick
     }
 }
@@ -208,6 +209,7 @@ fn tiny_base() -> Preset {
         seconds: tiny.seconds,
         max_frames: None,
         eval: EvalConfig { max_steps, episodes_per_house: 2, ..full.eval },
+        protocols: EvalProtocol::both(max_steps),
         ..full
     }
 }
@@ -395,48 +397,73 @@ const THESIS_TABLES: [ThesisTable; 2] = [
     },
 ];
 
-/// The thesis's Tables 3-1 and 3-2 from the runs: per setting, success rates within 1 to 5
-/// times the minimal steps on each evaluation, for random, and the trained policy (greedy and
-/// sampling) on predicted and on ground-truth representations, and the thesis's rows for
-/// comparison; then SPL and average lengths.
+/// The thesis's Tables 3-1 and 3-2 from the runs: per protocol and setting, success rates within
+/// 1 to 5 times the minimal steps on each evaluation, for random, and the trained policy (greedy
+/// and sampling) on predicted and on ground-truth representations; then SPL and average lengths.
+/// The thesis-calibrated protocol comes first, with the thesis's rows for comparison (its starts
+/// are as near their goals as the thesis's); the hard protocol follows without them.
 fn tables(runs: &[StudyRun]) -> String {
-    let mut md =
-        String::from("# cogmap thesis study\n\nSuccess rates [%] within n times the minimal steps (n x ms).\n");
-    for setting in [1u8, 2] {
-        let of_setting: Vec<&StudyRun> = runs.iter().filter(|r| r.setting == setting).collect();
-        let Some(first) = of_setting.first() else { continue };
-        let groups: Vec<&str> = first.summary.evaluations.iter().map(|g| g.name.as_str()).collect();
-        let _ = write!(md, "\n## Setting {setting}\n\n| policy |");
-        for g in &groups {
-            for n in 1..=5 {
-                let _ = write!(md, " {g} {n} x ms |");
+    let mut md = String::from(
+        "# cogmap thesis study\n\nSuccess rates [%] within n times the minimal steps (n x ms); 95% intervals \
+         are in each run's `tables.md`.\n",
+    );
+    let mut protocols: Vec<&str> = Vec::new();
+    for g in runs.iter().flat_map(|r| &r.summary.evaluations) {
+        if !protocols.contains(&g.protocol.as_str()) {
+            protocols.push(&g.protocol);
+        }
+    }
+    // the calibrated protocol first: it is the one the thesis's rows compare with
+    protocols.sort_by_key(|p| *p != StartRule::THESIS.name());
+    for protocol in protocols {
+        for setting in [1u8, 2] {
+            setting_tables(&mut md, runs, setting, protocol);
+        }
+    }
+    md
+}
+
+/// One setting's tables under one protocol (nothing if no run of the setting has it).
+fn setting_tables(md: &mut String, runs: &[StudyRun], setting: u8, protocol: &str) {
+    let of_setting: Vec<(&StudyRun, Vec<&GroupReport>)> = runs
+        .iter()
+        .filter(|r| r.setting == setting)
+        .map(|r| (r, r.summary.evaluations.iter().filter(|g| g.protocol == protocol).collect()))
+        .collect();
+    let Some((_, first)) = of_setting.iter().find(|(_, g)| !g.is_empty()) else { return };
+    let groups: Vec<&str> = first.iter().map(|g| g.name.as_str()).collect();
+    let _ = write!(md, "\n## Setting {setting}, {protocol} protocol\n\n");
+    if let Some(g) = first.first() {
+        let _ = writeln!(md, "{}.\n", crate::tables::describe(g));
+    }
+    let _ = write!(md, "| policy |");
+    for g in &groups {
+        for n in 1..=5 {
+            let _ = write!(md, " {g} {n} x ms |");
+        }
+    }
+    md.push('\n');
+    md.push_str(&"|---".repeat(1 + 5 * groups.len()));
+    md.push_str("|\n");
+    let mut rows: Vec<(String, Vec<&EvalReport>)> = vec![("random".into(), first.iter().map(|g| &g.random).collect())];
+    for (r, reports) in &of_setting {
+        let repr = match r.representation {
+            Representation::GroundTruth => "ground truth",
+            Representation::Predicted => "predicted",
+        };
+        rows.push((format!("ours, {repr}, greedy"), reports.iter().map(|g| &g.trained).collect()));
+        rows.push((format!("ours, {repr}, sampling"), reports.iter().map(|g| &g.trained_sampled).collect()));
+    }
+    for (label, reports) in &rows {
+        let _ = write!(md, "| {label} |");
+        for rep in reports {
+            for v in &rep.success_within_ms {
+                let _ = write!(md, " {:.1} |", 100.0 * v);
             }
         }
         md.push('\n');
-        md.push_str(&"|---".repeat(1 + 5 * groups.len()));
-        md.push_str("|\n");
-        let mut rows: Vec<(String, Vec<&EvalReport>)> =
-            vec![("random".into(), first.summary.evaluations.iter().map(|g| &g.random).collect())];
-        for r in &of_setting {
-            let repr = match r.representation {
-                Representation::GroundTruth => "ground truth",
-                Representation::Predicted => "predicted",
-            };
-            rows.push((format!("ours, {repr}, greedy"), r.summary.evaluations.iter().map(|g| &g.trained).collect()));
-            rows.push((
-                format!("ours, {repr}, sampling"),
-                r.summary.evaluations.iter().map(|g| &g.trained_sampled).collect(),
-            ));
-        }
-        for (label, reports) in &rows {
-            let _ = write!(md, "| {label} |");
-            for rep in reports {
-                for v in &rep.success_within_ms {
-                    let _ = write!(md, " {:.1} |", 100.0 * v);
-                }
-            }
-            md.push('\n');
-        }
+    }
+    if protocol == StartRule::THESIS.name() {
         for thesis in THESIS_TABLES.iter().filter(|t| t.setting == setting && t.groups[..] == groups[..]) {
             for (label, rates) in &thesis.rows {
                 let _ = write!(md, "| thesis {label} |");
@@ -446,22 +473,21 @@ fn tables(runs: &[StudyRun]) -> String {
                 md.push('\n');
             }
         }
-        md.push_str("\n| policy |");
-        for g in &groups {
-            let _ = write!(md, " {g} SPL | {g} average length | {g} episodes |");
+    }
+    md.push_str("\n| policy |");
+    for g in &groups {
+        let _ = write!(md, " {g} SPL | {g} average length | {g} episodes |");
+    }
+    md.push('\n');
+    md.push_str(&"|---".repeat(1 + 3 * groups.len()));
+    md.push_str("|\n");
+    for (label, reports) in &rows {
+        let _ = write!(md, "| {label} |");
+        for rep in reports {
+            let _ = write!(md, " {:.3} | {:.1} | {} |", rep.spl, rep.average_length, rep.episodes);
         }
         md.push('\n');
-        md.push_str(&"|---".repeat(1 + 3 * groups.len()));
-        md.push_str("|\n");
-        for (label, reports) in &rows {
-            let _ = write!(md, "| {label} |");
-            for rep in reports {
-                let _ = write!(md, " {:.3} | {:.1} | {} |", rep.spl, rep.average_length, rep.episodes);
-            }
-            md.push('\n');
-        }
     }
-    md
 }
 
 #[cfg(test)]

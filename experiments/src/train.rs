@@ -12,10 +12,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use cogmap_learner::{CheckpointDir, MetricsSnapshot};
+use cogmap_models::nets::{Model, Policy, PolicyConfig};
 use cogmap_rollout::eval::{EvalConfig, EvalPolicy, EvalReport, evaluate_with, load_houses};
 use cogmap_rollout::predicted::{Predictor, PredictorPaths};
-use cogmap_sim::episode::TargetSet;
+use cogmap_sim::episode::{StartRule, TargetSet};
 use cogmap_sim::procgen::Split;
+use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{self, Set, Source};
@@ -47,11 +49,21 @@ pub struct TrainOptions {
     pub predicted: Option<PredictorPaths>,
 }
 
-/// One evaluation of the trained and the random policy.
+/// One evaluation of the trained and the random policy: one group under one protocol.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GroupReport {
     /// The group's name (`new_houses`, `new_targets`, `trained_targets`, `new_scenes`, ...).
     pub name: String,
+    /// The protocol's name (`hard`, `thesis_calibrated`; summaries written before protocols
+    /// existed were `hard`).
+    #[serde(default = "hard")]
+    pub protocol: String,
+    /// How the protocol drew the starts.
+    #[serde(default)]
+    pub start: StartRule,
+    /// The protocol's step limit (0 in summaries written before protocols existed).
+    #[serde(default)]
+    pub max_steps: u32,
     /// The houses' split.
     pub split: Split,
     /// The houses' indices in the split.
@@ -64,6 +76,10 @@ pub struct GroupReport {
     pub trained_sampled: EvalReport,
     /// The random policy on the same episodes.
     pub random: EvalReport,
+}
+
+fn hard() -> String {
+    "hard".into()
 }
 
 /// `DIR/summary.json` of one training run.
@@ -83,13 +99,14 @@ pub struct Summary {
     pub train_houses: Vec<u64>,
     /// The first evaluation's houses (new houses for `quick`).
     pub test_houses: u64,
-    /// The first evaluation's trained policy, greedy.
+    /// The first evaluation's trained policy, greedy (the first group under the first protocol).
     pub trained: EvalReport,
     /// The first evaluation's trained policy, sampling.
     pub trained_sampled: EvalReport,
     /// The first evaluation's random policy.
     pub random: EvalReport,
-    /// Every evaluation (the first one repeated), by group.
+    /// Every evaluation (the first one repeated): every group under the first protocol, then
+    /// under the next.
     pub evaluations: Vec<GroupReport>,
     /// Frames the learner trained on.
     pub total_frames: u64,
@@ -222,32 +239,7 @@ pub fn train_once(
         Some(p) => Some(Predictor::load(p, &policy, &preset.eval.obs).context("loading the frozen networks")?),
         None => None,
     };
-    let mut evaluations = Vec::with_capacity(preset.evals.len());
-    for group in &preset.evals {
-        tracing::info!(group = %group.name, houses = group.houses, "evaluating");
-        let what = || format!("evaluating on {}", group.name);
-        let worlds = load_houses(group.split, group.first, group.houses).with_context(what)?;
-        let cfg = EvalConfig {
-            episodes_per_house: group.episodes_per_house,
-            targets: group.targets.clone(),
-            ..preset.eval.clone()
-        };
-        let run = |p: &EvalPolicy<'_>| {
-            evaluate_with(p, &policy, &worlds, &cfg, predictor.as_ref()).map(|(report, _)| report).with_context(what)
-        };
-        let greedy = run(&EvalPolicy::Greedy(trained.model()))?;
-        let sampled = run(&EvalPolicy::Sampled(trained.model()))?;
-        let random = run(&EvalPolicy::Random)?;
-        evaluations.push(GroupReport {
-            name: group.name.clone(),
-            split: group.split,
-            houses: (group.first..group.first + group.houses).collect(),
-            targets: group.targets.clone(),
-            trained: greedy,
-            trained_sampled: sampled,
-            random,
-        });
-    }
+    let evaluations = evaluate_groups(preset, &policy, trained.model(), predictor.as_ref())?;
     let first = evaluations.first().context("the preset has no evaluation")?.clone();
     let summary = Summary {
         preset: preset.name.clone(),
@@ -269,10 +261,69 @@ pub fn train_once(
     let json = serde_json::to_vec_pretty(&summary).context("encoding the summary")?;
     let path = out.join("summary.json");
     cogmap_fs::write_atomic(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+    let path = out.join("tables.md");
+    let tables = crate::tables::run_tables(&summary);
+    cogmap_fs::write_atomic(&path, tables.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     if let Err(e) = write_learning_curve(out) {
         tracing::warn!("no learning curve: {e:#}");
     }
     Ok(Some(summary))
+}
+
+/// Evaluates the trained policy (greedy and sampling) and the random one on every group of
+/// `preset.evals` under every protocol of [`Preset::final_protocols`], protocol after protocol,
+/// with a progress bar.
+fn evaluate_groups(
+    preset: &Preset,
+    policy: &PolicyConfig,
+    model: &Model<Policy>,
+    predictor: Option<&Predictor>,
+) -> Result<Vec<GroupReport>> {
+    let protocols = preset.final_protocols();
+    let bar = ProgressBar::new((protocols.len() * preset.evals.len() * 3) as u64);
+    let style = ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix("evaluating");
+    let mut evaluations = Vec::with_capacity(bar.length().unwrap_or(0) as usize);
+    for protocol in &protocols {
+        for group in &preset.evals {
+            tracing::info!(group = %group.name, protocol = %protocol.name, houses = group.houses, "evaluating");
+            let what = || format!("evaluating on {} ({})", group.name, protocol.name);
+            let worlds = load_houses(group.split, group.first, group.houses).with_context(what)?;
+            let cfg = EvalConfig {
+                episodes_per_house: group.episodes_per_house,
+                targets: group.targets.clone(),
+                start: protocol.start,
+                max_steps: protocol.max_steps,
+                ..preset.eval.clone()
+            };
+            let run = |p: &EvalPolicy<'_>, name: &str| {
+                bar.set_message(format!("{} {} {name}", protocol.name, group.name));
+                let r = evaluate_with(p, policy, &worlds, &cfg, predictor).map(|(report, _)| report).with_context(what);
+                bar.inc(1);
+                r
+            };
+            let greedy = run(&EvalPolicy::Greedy(model), "greedy")?;
+            let sampled = run(&EvalPolicy::Sampled(model), "sampled")?;
+            let random = run(&EvalPolicy::Random, "random")?;
+            evaluations.push(GroupReport {
+                name: group.name.clone(),
+                protocol: protocol.name.clone(),
+                start: protocol.start,
+                max_steps: protocol.max_steps,
+                split: group.split,
+                houses: (group.first..group.first + group.houses).collect(),
+                targets: group.targets.clone(),
+                trained: greedy,
+                trained_sampled: sampled,
+                random,
+            });
+        }
+    }
+    bar.finish();
+    Ok(evaluations)
 }
 
 /// Draws `DIR/learning_curve.png` from `DIR/metrics.jsonl`: the loss per metrics window above,

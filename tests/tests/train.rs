@@ -134,6 +134,11 @@ fn train_through_env_server() {
     assert!(summary["total_updates"].as_u64().unwrap() >= 30, "{summary}");
     assert!(summary["total_frames"].as_u64().unwrap() > 0, "{summary}");
     assert!(out.join("summary.json").is_file());
+    let protocols: Vec<&str> =
+        summary["evaluations"].as_array().unwrap().iter().map(|g| g["protocol"].as_str().unwrap()).collect();
+    assert_eq!(protocols, ["hard", "thesis_calibrated"], "{summary}");
+    let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(tables.contains("## new_houses — hard protocol") && tables.contains("| random |"), "{tables}");
 
     // The run wrote its resolved config first; training again from it writes the same bytes, and
     // the learner (which reads it) agrees.
@@ -232,10 +237,16 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
         let want = if r["representation"] == "predicted" { "predicted" } else { "ground_truth" };
         assert_eq!(s["representation"], want, "{r}");
         assert!(s["total_updates"].as_u64().unwrap() >= 4, "{r}");
-        let groups: Vec<&str> =
-            s["evaluations"].as_array().unwrap().iter().map(|g| g["name"].as_str().unwrap()).collect();
-        let want: &[&str] =
+        let groups: Vec<(&str, &str)> = s["evaluations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|g| (g["protocol"].as_str().unwrap(), g["name"].as_str().unwrap()))
+            .collect();
+        let names: &[&str] =
             if r["setting"] == 1 { &["new_targets", "trained_targets"] } else { &["new_scenes", "trained_scenes"] };
+        let want: Vec<(&str, &str)> =
+            ["hard", "thesis_calibrated"].iter().flat_map(|p| names.iter().map(move |n| (*p, *n))).collect();
         assert_eq!(groups, want, "{r}");
         for g in s["evaluations"].as_array().unwrap() {
             for policy in ["trained", "trained_sampled", "random"] {
@@ -251,7 +262,16 @@ fn thesis_tiny_study_runs_every_setting_and_representation() {
     assert_eq!(new, trained, "{s1}");
     assert_eq!(trained.as_array().unwrap().len(), 6, "{s1}");
     let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
-    assert!(tables.contains("## Setting 1") && tables.contains("## Setting 2"), "{tables}");
+    for protocol in ["thesis_calibrated", "hard"] {
+        for setting in [1, 2] {
+            assert!(tables.contains(&format!("## Setting {setting}, {protocol} protocol")), "{tables}");
+        }
+    }
+    let calibrated = tables.find("thesis_calibrated protocol").unwrap();
+    assert!(calibrated < tables.find("hard protocol").unwrap(), "the calibrated protocol comes first: {tables}");
+    assert_eq!(tables.matches("| thesis f) ours, ground truth |").count(), 2, "the thesis's rows, once a setting");
+    let run_tables = std::fs::read_to_string(out.join("thesis-tiny-s2-gt").join("tables.md")).unwrap();
+    assert!(run_tables.contains("## new_scenes — thesis_calibrated protocol"), "{run_tables}");
     assert!(tables.contains("ours, predicted, greedy") && tables.contains("new_scenes 5 x ms"), "{tables}");
     assert!(tables.contains("| thesis f) ours, ground truth | 28.0 | 40.1 |"), "{tables}");
 

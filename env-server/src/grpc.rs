@@ -20,7 +20,7 @@ use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::pool::{DEFAULT_MAP_EXTENT, EnvPool, HouseSource, ObsSpec, Observation, PoolConfig, PoolError};
 use cogmap_sim::category::{Category, class_name, num_classes};
-use cogmap_sim::episode::{EpisodeConfig, GoalKind, Shaping, TargetSet};
+use cogmap_sim::episode::{DistanceLaw, EpisodeConfig, GoalKind, Shaping, StartDistances, StartRule, TargetSet};
 use cogmap_sim::nav::State;
 use cogmap_sim::procgen::Split;
 
@@ -191,6 +191,20 @@ pub fn episode_from_proto(spec: Option<&pb::EpisodeSpec>) -> Result<EpisodeConfi
         }
         config.shaping = Some(Shaping { distance: sh.distance, step_penalty: sh.step_penalty });
     }
+    if let Some(sd) = &s.start_distances {
+        let law = match sd.law.as_str() {
+            "geometric" => DistanceLaw::Geometric,
+            "power_law" => DistanceLaw::PowerLaw,
+            other => {
+                return Err(PoolError::InvalidArgument(format!(
+                    "start_distances law {other:?} (known: geometric, power_law)"
+                )));
+            }
+        };
+        let rule = StartDistances { law, parameter: sd.parameter, max_distance: sd.max_distance };
+        rule.validate().map_err(PoolError::InvalidArgument)?;
+        config.start = StartRule::ThesisCalibrated(rule);
+    }
     config.goal = if s.objectnav_goal { GoalKind::ObjectNav } else { GoalKind::BestViews };
     let categories = |names: &[String]| -> Result<Vec<Category>, PoolError> {
         names
@@ -222,6 +236,18 @@ pub fn episode_to_proto(config: &EpisodeConfig) -> pb::EpisodeSpec {
         objectnav_goal: matches!(config.goal, GoalKind::ObjectNav),
         success_reward: config.success_reward,
         shaping: config.shaping.map(|s| pb::RewardShaping { distance: s.distance, step_penalty: s.step_penalty }),
+        start_distances: match config.start {
+            StartRule::Hard => None,
+            StartRule::ThesisCalibrated(d) => Some(pb::StartDistances {
+                law: match d.law {
+                    DistanceLaw::Geometric => "geometric",
+                    DistanceLaw::PowerLaw => "power_law",
+                }
+                .into(),
+                parameter: d.parameter,
+                max_distance: d.max_distance,
+            }),
+        },
         targets: match &config.targets {
             TargetSet::Only(v) => names(v),
             _ => Vec::new(),
@@ -608,8 +634,27 @@ mod tests {
                 goal: GoalKind::ObjectNav,
                 targets: TargetSet::Except(vec![cogmap_sim::category::Category::Bed]),
                 shaping: Some(Shaping { distance: 0.2, step_penalty: 0.01 }),
+                start: StartRule::ThesisCalibrated(StartDistances::THESIS),
+            },
+            EpisodeConfig {
+                start: StartRule::ThesisCalibrated(StartDistances {
+                    law: DistanceLaw::PowerLaw,
+                    parameter: 1.5,
+                    max_distance: 12,
+                }),
+                ..EpisodeConfig::default()
             },
         ];
+        let bad = pb::EpisodeSpec {
+            start_distances: Some(pb::StartDistances { law: "uniform".into(), parameter: 1.0, max_distance: 3 }),
+            ..Default::default()
+        };
+        assert!(episode_from_proto(Some(&bad)).unwrap_err().to_string().contains("uniform"));
+        let bad = pb::EpisodeSpec {
+            start_distances: Some(pb::StartDistances { law: "geometric".into(), parameter: 2.0, max_distance: 3 }),
+            ..Default::default()
+        };
+        assert!(episode_from_proto(Some(&bad)).is_err());
         for c in configs {
             assert_eq!(episode_from_proto(Some(&episode_to_proto(&c))).unwrap(), c);
         }

@@ -16,7 +16,7 @@ use cogmap_sim::seed::splitmix64 as mix;
 use std::sync::Arc;
 
 use cogmap_models::nets::{Model, Policy, PolicyConfig};
-use cogmap_sim::episode::{EnvError, EpisodeConfig, GoalKind, TargetSet, World};
+use cogmap_sim::episode::{EnvError, EpisodeConfig, GoalKind, StartRule, TargetSet, World};
 use cogmap_sim::procgen::{ProcgenError, Split, generate_split};
 use cogmap_sim::render::Camera;
 use serde::{Deserialize, Serialize};
@@ -36,8 +36,11 @@ pub struct EvalConfig {
     pub episodes_per_house: usize,
     /// Steps after which an episode fails (the thesis's 1000).
     pub max_steps: u32,
-    /// Minimal oracle distance of the starts.
+    /// Minimal oracle distance of the starts under [`StartRule::Hard`].
     pub min_distance: u32,
+    /// How the starts are drawn: cogmap's hard protocol or the thesis-calibrated one.
+    #[serde(default)]
+    pub start: StartRule,
     /// Seed of the episodes (starts, targets) and of the random policy.
     pub seed: u64,
     /// How the ground-truth planes are made.
@@ -63,6 +66,7 @@ impl Default for EvalConfig {
             episodes_per_house: 10,
             max_steps: 1000,
             min_distance: 5,
+            start: StartRule::Hard,
             seed: 0,
             obs: PlaneSpec::default(),
             goal: GoalKind::BestViews,
@@ -93,6 +97,7 @@ impl EvalConfig {
             episode: EpisodeConfig {
                 max_steps: self.max_steps,
                 min_distance: self.min_distance,
+                start: self.start,
                 goal: self.goal,
                 targets: self.targets.clone(),
                 ..EpisodeConfig::default()
@@ -410,6 +415,24 @@ mod tests {
         let o = per_world.run(&specs[..1], &mut OracleAgent, &mut |t, active| steps.push((t, active))).unwrap();
         let want: Vec<(usize, usize)> = (1..=o[0].min_steps as usize).map(|t| (t, 1)).collect();
         assert_eq!(steps, want, "one call per lockstep step");
+    }
+
+    #[test]
+    fn the_calibrated_protocol_starts_nearer_with_the_same_targets() {
+        let worlds = load_houses(Split::Val, 0, 2).unwrap();
+        let (pc, hard) = cfg();
+        let near = EvalConfig { start: StartRule::THESIS, ..hard.clone() };
+        let (h, hrecs) = evaluate(&EvalPolicy::Oracle, &pc, &worlds, &hard).unwrap();
+        let (n, nrecs) = evaluate(&EvalPolicy::Oracle, &pc, &worlds, &near).unwrap();
+        assert!(hrecs.iter().all(|r| r.min_steps >= hard.min_distance));
+        assert!(nrecs.iter().all(|r| r.min_steps >= 1));
+        assert!(n.average_min_steps < h.average_min_steps, "{} against {}", n.average_min_steps, h.average_min_steps);
+        let targets = |recs: &[EpisodeRecord]| recs.iter().map(|r| r.target).collect::<Vec<_>>();
+        assert_eq!(targets(&hrecs), targets(&nrecs), "the start rule draws after the target");
+        assert_eq!(
+            evaluate(&EvalPolicy::Random, &pc, &worlds, &near).unwrap(),
+            evaluate(&EvalPolicy::Random, &pc, &worlds, &near).unwrap()
+        );
     }
 
     /// The figures of the harness this one replaced, for the same seeds (random successes make the

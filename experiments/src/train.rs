@@ -147,6 +147,13 @@ pub fn train_once(
     interrupted: &AtomicBool,
 ) -> Result<Option<Summary>> {
     let wall = Instant::now();
+    // The env-server's episode spec has no start rule: its environments would start hard.
+    if !opts.local_envs && preset.episode.start != StartRule::Hard {
+        bail!(
+            "episode.start = {} needs --local-envs (the env-server's environments only draw hard starts)",
+            preset.episode.start.name()
+        );
+    }
     let actors = preset.actors.max(1);
     let seconds = preset.seconds;
     let config_path = config::write(out, preset)?;
@@ -360,6 +367,25 @@ fn write_learning_curve(dir: &Path) -> Result<()> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn calibrated_training_starts_need_local_environments() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut preset = Preset::tiny();
+        preset.episode.start = StartRule::THESIS;
+        let opts = TrainOptions {
+            exe: dir.path().join("no-such-cogmap"),
+            out: dir.path().join("run"),
+            transport: Transport::Ipc,
+            max_updates: None,
+            seed: 0,
+            local_envs: false,
+            predicted: None,
+        };
+        let e = train_once(&opts, &preset, &opts.out, None, false, &AtomicBool::new(false)).unwrap_err();
+        assert!(e.to_string().contains("--local-envs"), "{e}");
+        assert!(!opts.out.exists(), "refused before anything is written");
+    }
 
     #[test]
     fn the_learning_curve_is_drawn_from_the_metrics_and_names_its_frames() {

@@ -3,9 +3,10 @@
 //! weights. Run configs ([`crate::config`]) are presets written out as TOML.
 
 use cogmap_learner::LearnerConfig;
-use cogmap_models::nets::{PolicyConfig, PolicyVariant};
+use cogmap_models::nets::{Core, PolicyConfig, PolicyVariant};
+use cogmap_models::optim::LrSchedule;
 use cogmap_rollout::eval::EvalConfig;
-use cogmap_sim::episode::{EpisodeConfig, StartRule, TargetSet};
+use cogmap_sim::episode::{EpisodeConfig, Shaping, StartRule, TargetSet};
 use cogmap_sim::procgen::Split;
 use serde::{Deserialize, Serialize};
 
@@ -117,7 +118,7 @@ impl Preset {
     /// The presets [`Preset::by_name`] knows, each with what it is for (the thesis study's runs,
     /// `thesis[-tiny]-s{1,2}-{gt,predicted}`, are listed by [`crate::thesis::Study::runs`]).
     pub const NAMES: [(&'static str, &'static str); 4] = [
-        ("quick", "ground truth, a small policy, 8 training houses, new houses at test; about 10 minutes"),
+        ("quick", "ground truth, a small recurrent policy, 8 training houses, new houses at test; about 13 minutes"),
         ("tiny", "the tests' preset: one house, seconds of training"),
         ("thesis", "the thesis's chapter-3 study: settings 1 and 2, ground truth and predicted, four runs"),
         ("thesis-tiny", "the thesis study at test size"),
@@ -139,29 +140,42 @@ impl Preset {
         }
     }
 
-    /// `quick`: ground-truth representations, a small policy, several training houses, new houses
-    /// at test; about 10 minutes on 2 cores.
+    /// `quick`: ground-truth representations, a small recurrent policy (a 64-unit GRU that also
+    /// sees its previous action), Habitat's shaping reward beside the thesis's, several training
+    /// houses, new houses at test; about 13 minutes on 2 cores with the final evaluation. The
+    /// choices are measured in docs/experiments/ablations.md.
     pub fn quick() -> Preset {
-        let policy = PolicyConfig::small();
+        let policy = PolicyConfig { core: Core::Gru { hidden: 64 }, prev_action: true, ..PolicyConfig::small() };
         let max_steps = 100;
         Preset {
             name: "quick".into(),
             learner: LearnerConfig {
                 policy,
                 seed: 1,
+                // Inside the square root, the default 0.1 dwarfs the per-weight squared
+                // gradients and turns RMSProp into plain SGD.
+                rmsprop_eps: 1e-5,
+                lr: LrSchedule::Constant { lr: 7e-4 },
                 max_chunk_steps: 20,
                 broadcast_every: 1,
                 max_policy_lag: 30,
                 ..LearnerConfig::default()
             },
-            // A success bonus (the thesis has none) gives the short run a clear learning signal.
-            episode: EpisodeConfig { max_steps, min_distance: 5, success_reward: 1.0, ..EpisodeConfig::default() },
+            // A success bonus and the shaping term (the thesis has neither) give the short run a
+            // dense learning signal.
+            episode: EpisodeConfig {
+                max_steps,
+                min_distance: 5,
+                success_reward: 1.0,
+                shaping: Some(Shaping::default()),
+                ..EpisodeConfig::default()
+            },
             train_first: 0,
             train_houses: 8,
             envs_per_actor: 16,
             chunk_steps: 20,
             batch_chunks: 16,
-            seconds: 600,
+            seconds: 720,
             max_frames: None,
             actors: 1,
             eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },

@@ -181,7 +181,8 @@ fn full_base() -> Preset {
             lr: LrSchedule::Constant { lr: LEARNING_RATE },
             ..quick.learner
         },
-        episode: EpisodeConfig { max_steps: TRAIN_MAX_STEPS, ..quick.episode },
+        // The thesis's reward (eq. 3.5) and success bonus, without quick's shaping.
+        episode: EpisodeConfig { max_steps: TRAIN_MAX_STEPS, shaping: None, ..quick.episode },
         train_houses: 1,
         max_frames: Some(FULL_FRAMES),
         // Only bounds a hung sitting: the frame budget ends the run.

@@ -130,6 +130,10 @@ pub fn run_presets(args: PresetsArgs) -> Result<()> {
                 .map(|r| r.name())
                 .collect();
             println!("\nThe thesis study's runs, each a preset of its own: {}", runs.join(", "));
+            println!(
+                "\ncogmap pretrain presets: quick, full (mapper, segmenter, planner: `cogmap pretrain NET --preset P`),\n\
+                 ch4 (chapter 4's planner study, Tables 4-1/4-2 and figures: `cogmap pretrain planner --preset ch4`)"
+            );
         }
         Some(PresetsWhat::Show { name }) => {
             let preset =

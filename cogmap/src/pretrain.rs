@@ -8,6 +8,7 @@ use anyhow::{Context, bail};
 use cogmap_dataset::Kind;
 use cogmap_experiments::config;
 use cogmap_models::nets::planner::FuserKind;
+use cogmap_pretrain::ch4::{Ch4Config, plan_ch4};
 use cogmap_pretrain::preset::{Overrides, Preset, PretrainConfig, default_run, plan};
 use cogmap_pretrain::{EpisodeOptions, Progress};
 
@@ -32,7 +33,8 @@ pub struct PretrainArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Run a whole preset pipeline (quick: dataset + training + validation in at most 30 min on
-    /// 2 cores; full: longer, more data); its dataset goes to OUT/data.
+    /// 2 cores; full: longer, more data); its dataset goes to OUT/data. `planner --preset ch4`:
+    /// chapter 4's study (settings 1 and 2, Tables 4-1 and 4-2, figures) within an hour.
     #[arg(long, conflicts_with_all = ["data", "config"])]
     pub preset: Option<String>,
     /// A run config in TOML (every run writes its own to OUT/config.toml); --data replaces its
@@ -72,11 +74,68 @@ pub struct PretrainArgs {
     /// Softmax temperature of the sampling planner in its evaluation (default 1).
     #[arg(long)]
     pub temperature: Option<f64>,
+    /// `--preset ch4`: a mapper checkpoint whose predictions on test houses are drawn.
+    #[arg(long, value_name = "FILE")]
+    pub mapper: Option<PathBuf>,
+    /// `--preset ch4`: a segmenter checkpoint whose predictions on test houses are drawn.
+    #[arg(long, value_name = "FILE")]
+    pub segmenter: Option<PathBuf>,
+}
+
+/// `cogmap pretrain planner --preset ch4` (or `--config` of such a run): chapter 4's study.
+fn run_ch4(args: &PretrainArgs) -> anyhow::Result<()> {
+    let mut base: Ch4Config = match &args.config {
+        Some(path) => config::resolve_table(config::read_table(path)?, &[])
+            .with_context(|| format!("config {}", path.display()))?,
+        None => plan_ch4(&args.out)?,
+    };
+    base = base.with_out(&args.out);
+    if let Some(n) = args.episodes {
+        base.episodes.count = n;
+    }
+    if let Some(t) = args.temperature {
+        base.episodes.temperature = t;
+    }
+    if args.mapper.is_some() {
+        base.mapper_checkpoint = args.mapper.clone();
+    }
+    if args.segmenter.is_some() {
+        base.segmenter_checkpoint = args.segmenter.clone();
+    }
+    let sets: Vec<config::Set> =
+        args.sets.iter().map(|s| s.parse().with_context(|| format!("--set {s}"))).collect::<anyhow::Result<_>>()?;
+    let cfg: Ch4Config = config::resolve_table(config::to_table(&base)?, &sets)?;
+    let cfg = cfg.with_out(&args.out);
+    cfg.check().context("pretrain planner --preset ch4")?;
+    config::write(&args.out, &cfg)?;
+    let mut bars = cogmap_experiments::progress::Bars::default();
+    let result = cfg.run(&mut bars).with_context(|| format!("chapter 4's study into {}", args.out.display()))?;
+    bars.end();
+    println!("{}", serde_json::to_string(&result)?);
+    Ok(())
+}
+
+/// Whether a config file is a chapter 4 study's (it has the two settings).
+fn is_ch4_config(path: &std::path::Path) -> bool {
+    config::read_table(path).is_ok_and(|t| t.contains_key("setting1"))
 }
 
 /// Runs `cogmap pretrain`.
 pub fn run_pretrain(args: PretrainArgs) -> anyhow::Result<()> {
     let kind: Kind = args.net.parse().with_context(|| format!("unknown network {:?}", args.net))?;
+    let ch4 = args.preset.as_deref() == Some("ch4") || args.config.as_deref().is_some_and(is_ch4_config);
+    if ch4 {
+        if kind != Kind::Planner {
+            bail!("--preset ch4 (chapter 4's study) trains the planner: cogmap pretrain planner --preset ch4");
+        }
+        if args.steps.is_some() || args.batch.is_some() || args.lr.is_some() || args.fuser.is_some() {
+            bail!("ch4 has two training runs: change them with --set setting1.run.train.steps=N etc.");
+        }
+        return run_ch4(&args);
+    }
+    if args.mapper.is_some() || args.segmenter.is_some() {
+        bail!("--mapper and --segmenter belong to --preset ch4");
+    }
     if args.fuser.is_some() && kind != Kind::Planner {
         bail!("--fuser applies to the planner only");
     }

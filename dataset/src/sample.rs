@@ -14,7 +14,7 @@ use cogmap_sim::procgen::{Split, generate_split, house_seed};
 use cogmap_sim::render::{Frame, Pose, Renderer};
 use cogmap_sim::scene::Scene;
 use cogmap_sim::seed::splitmix64 as mix;
-use cogmap_sim::topdown::{free_space_map, semantic_pyramid};
+use cogmap_sim::topdown::{free_space_map, semantic_pyramid_at};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -278,7 +278,7 @@ fn planner_draws(
     let kind = cfg.planner_goal;
     let nav = world.nav();
     let mut tables = Vec::new();
-    for target in world.targets_for(kind, &camera) {
+    for target in world.targets_for(kind, &camera).into_iter().filter(|&t| cfg.planner_targets.allows(t)) {
         let goals = world.goals(target, kind, &camera).map_err(|source| DatasetError::Env { split, index, source })?;
         let mut by: BTreeMap<u32, Vec<State>> = BTreeMap::new();
         for s in nav.free_states() {
@@ -351,17 +351,17 @@ fn sample_planner(
     let one = cells * cells * classes;
     out.maps.par_chunks_mut(SCALES * one).zip(draws.par_iter()).for_each_init(
         || vec![0u8; SCALES * one],
-        |cell_major, (maps, d)| planner_maps(scene, d.state, cells, cell_major, maps),
+        |cell_major, (maps, d)| planner_maps(scene, d.state, cells, &cfg.planner_extents_m, cell_major, maps),
     );
     Ok(out)
 }
 
 /// The 3-scale semantic maps of a state, class axis first: `semantic_pyramid` computes them
 /// cell-major (i, j, class) into `scratch`, and they are transposed to (class, i, j) per scale.
-fn planner_maps(scene: &Scene, state: State, cells: usize, scratch: &mut [u8], out: &mut [u8]) {
+fn planner_maps(scene: &Scene, state: State, cells: usize, extents: &[f32], scratch: &mut [u8], out: &mut [u8]) {
     let classes = num_classes();
     let one = cells * cells * classes;
-    semantic_pyramid(scene, Pose::from(state), cells, scratch);
+    semantic_pyramid_at(scene, Pose::from(state), cells, extents, scratch);
     for (src, dst) in scratch.chunks_exact(one).zip(out.chunks_exact_mut(one)) {
         for (cell, classes_of_cell) in src.chunks_exact(classes).enumerate() {
             for (c, &v) in classes_of_cell.iter().enumerate() {
@@ -527,7 +527,7 @@ mod tests {
         for (i, d) in draws.iter().enumerate().step_by(37) {
             assert_eq!(s.targets[i], d.target.class_id());
             assert_eq!(s.actions[i], d.action.index() as u8);
-            semantic_pyramid(w.scene(), Pose::from(d.state), 8, &mut cell_major);
+            semantic_pyramid_at(w.scene(), Pose::from(d.state), 8, &cfg.planner_extents_m, &mut cell_major);
             let maps = &s.maps[i * s.maps_per_sample()..(i + 1) * s.maps_per_sample()];
             for scale in 0..3 {
                 for cell in 0..64 {

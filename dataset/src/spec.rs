@@ -1,10 +1,10 @@
 //! What a dataset holds: the sampling config and the full dataset spec.
 
-use cogmap_sim::episode::GoalKind;
+use cogmap_sim::episode::{GoalKind, TargetSet};
 use cogmap_sim::nav::CELL;
 use cogmap_sim::procgen::{SPLIT_INDEX_LIMIT, Split};
 use cogmap_sim::render::Camera;
-use cogmap_sim::topdown::MapSpec;
+use cogmap_sim::topdown::{MapSpec, SEMANTIC_SCALES};
 use serde::{Deserialize, Serialize};
 
 use crate::error::DatasetError;
@@ -22,8 +22,11 @@ pub struct SampleConfig {
     pub map_cells: usize,
     /// Mapper free-space map side in metres.
     pub map_extent_m: f32,
-    /// Cells per side of each of the planner's 3 semantic scales (`SEMANTIC_SCALES`: 4, 2, 1 m).
+    /// Cells per side of each of the planner's 3 semantic scales.
     pub planner_cells: usize,
+    /// Sides in metres of the planner's 3 semantic scales, largest first (default
+    /// `SEMANTIC_SCALES`, the thesis's 4, 2 and 1 m); the planner must be built for the same.
+    pub planner_extents_m: [f32; 3],
     /// Mapper and segmenter: the position is moved off the cell centre by up to this many metres
     /// along each axis (uniform; 0 = on the grid, the policy's setting; at most half a cell).
     pub jitter_m: f32,
@@ -37,6 +40,9 @@ pub struct SampleConfig {
     pub planner_goal: GoalKind,
     /// Planner: how start states are spread over oracle distances.
     pub planner_distances: DistanceSampling,
+    /// Planner: the targets drawn (the house's usable targets that this allows; chapter 4's
+    /// setting 1 trains on some targets of a house and tests on the others).
+    pub planner_targets: TargetSet,
 }
 
 /// How the planner's states are spread over their oracle distance to the target's goals.
@@ -62,11 +68,13 @@ impl Default for SampleConfig {
             map_cells: 32,
             map_extent_m: 3.2,
             planner_cells: 32,
+            planner_extents_m: SEMANTIC_SCALES,
             jitter_m: 0.0,
             jitter_yaw_deg: 0.0,
             segmenter_cross_views: false,
             planner_goal: GoalKind::BestViews,
             planner_distances: DistanceSampling::LogDistance,
+            planner_targets: TargetSet::Any,
         }
     }
 }
@@ -97,6 +105,10 @@ impl SampleConfig {
         self.map_spec().validate().map_err(DatasetError::InvalidSpec)?;
         if self.planner_cells == 0 || self.planner_cells > 256 {
             return bad(format!("planner map size {} must be 1..=256 cells", self.planner_cells));
+        }
+        let e = self.planner_extents_m;
+        if !(e.iter().all(|&x| x > 0.0 && x <= 50.0) && e[0] >= e[1] && e[1] >= e[2]) {
+            return bad(format!("planner map extents {e:?} m must be in (0, 50] and largest first"));
         }
         if !(0.0..=CELL / 2.0).contains(&self.jitter_m) {
             return bad(format!("position jitter {} m must be in [0, {}]", self.jitter_m, CELL / 2.0));

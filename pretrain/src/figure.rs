@@ -12,7 +12,7 @@ use cogmap_rollout::eval::EpisodeRecord;
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::World;
 use cogmap_sim::render::Pose;
-use cogmap_sim::topdown::semantic_pyramid;
+use cogmap_sim::topdown::semantic_pyramid_at;
 use cogmap_sim::viz::{HouseMap, semantic_map_image, upscale};
 use image::{Rgb, RgbImage};
 use serde_json::{Value, json};
@@ -47,7 +47,7 @@ pub fn draw_episode(
     let k = num_classes();
     let one = cells * cells * k;
     let mut raw = vec![0u8; 3 * one];
-    semantic_pyramid(world.scene(), Pose::from(record.start), cells, &mut raw);
+    semantic_pyramid_at(world.scene(), Pose::from(record.start), cells, &net.config().scale_extents_m, &mut raw);
     let tile = cells as u32 * ZOOM;
     let grid_w = 3 * tile + 4 * PAD;
     let grid_h = 3 * tile + 4 * PAD;

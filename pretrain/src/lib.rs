@@ -5,6 +5,7 @@
 //! training, validation) on a small machine.
 
 pub mod batch;
+pub mod ch4;
 pub mod curve;
 pub mod draw;
 pub mod error;

@@ -13,7 +13,7 @@ use cogmap_sim::episode::Env;
 use cogmap_sim::nav::{Action, State};
 use cogmap_sim::render::Pose;
 use cogmap_sim::scene::Scene;
-use cogmap_sim::topdown::semantic_pyramid;
+use cogmap_sim::topdown::semantic_pyramid_at;
 use rayon::prelude::*;
 
 use crate::batch::{PlannerBatch, planner_batch};
@@ -21,6 +21,18 @@ use crate::error::{PretrainError, Result};
 use crate::trainer::{Metrics, Task};
 
 const EVAL_BATCH: usize = 128;
+
+/// Checks that a dataset's maps have the planner's sides: a planner evaluated on maps of other
+/// extents than it was trained on sees another world.
+pub fn check_extents(sample: &cogmap_dataset::SampleConfig, cfg: &PlannerConfig) -> Result<()> {
+    if sample.planner_extents_m.as_slice() != cfg.scale_extents_m.as_slice() {
+        return Err(PretrainError::Mismatch(format!(
+            "the dataset's planner maps span {:?} m, the planner's scales {:?} m",
+            sample.planner_extents_m, cfg.scale_extents_m
+        )));
+    }
+    Ok(())
+}
 
 /// Checks that samples fit a planner configuration.
 pub fn check_fit(s: &PlannerSamples, cfg: &PlannerConfig, what: &str) -> Result<()> {
@@ -119,15 +131,22 @@ impl Task for PlannerTask {
     }
 }
 
-/// The planner's input at agent states: the ground-truth semantic pyramid of each (scene, state),
-/// class axis first, with the one-hot target classes.
-pub fn observe(scenes: &[(&Scene, State, u8)], classes: usize, cells: usize, device: &Device) -> Result<PlannerInput> {
+/// The planner's input at agent states: the ground-truth semantic maps of sides `extents` of each
+/// (scene, state), class axis first, with the one-hot target classes: what the dataset's planner
+/// samples hold for the same state and extents.
+pub fn observe(
+    scenes: &[(&Scene, State, u8)],
+    classes: usize,
+    cells: usize,
+    extents: &[f32],
+    device: &Device,
+) -> Result<PlannerInput> {
     let one = cells * cells * classes;
     let per: Vec<Vec<f32>> = scenes
         .par_iter()
         .map(|&(scene, state, _)| {
             let mut raw = vec![0u8; 3 * one];
-            semantic_pyramid(scene, Pose::from(state), cells, &mut raw);
+            semantic_pyramid_at(scene, Pose::from(state), cells, extents, &mut raw);
             // cell-major (i, j, class) to class-first (class, i, j), per scale
             let mut out = vec![0f32; 3 * one];
             for s in 0..3 {
@@ -185,7 +204,7 @@ impl<'a> PlannerPolicy<'a> {
     /// The planner's outputs at given (scene, state, target class) triples.
     pub fn outputs_at(&self, obs: &[(&Scene, State, u8)]) -> Result<PlannerOutput> {
         let cfg = cogmap_models::nets::Network::config(self.net);
-        let input = observe(obs, cfg.num_classes, cfg.map_size, &self.device)?;
+        let input = observe(obs, cfg.num_classes, cfg.map_size, &cfg.scale_extents_m, &self.device)?;
         Ok(self.net.forward(&input)?)
     }
 
@@ -255,4 +274,81 @@ pub fn oracle_paths(envs: &[Env]) -> Vec<Vec<(State, Vec<Action>)>> {
             out
         })
         .collect()
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use cogmap_dataset::{Kind, SampleConfig, sample_house};
+    use cogmap_sim::category::Category;
+    use cogmap_sim::episode::World;
+    use cogmap_sim::procgen::{Split, generate_split};
+
+    use super::*;
+    use crate::preset::WIDE_SCALES;
+
+    /// What the evaluation feeds the planner at a state is what the dataset trained it on there:
+    /// for dataset samples (wide scales), some free state of the house gives exactly the sample's
+    /// maps through [`observe`], the same one-hot target, and the oracle's optimal actions at that
+    /// state are the sample's optimal set (same action indices and heading convention).
+    #[test]
+    fn evaluation_observations_and_labels_match_the_dataset() {
+        let cfg = SampleConfig {
+            image_size: 16,
+            planner_cells: 8,
+            planner_extents_m: WIDE_SCALES,
+            ..SampleConfig::default()
+        };
+        let (split, index, n) = (Split::Train, 0, 4);
+        let s = sample_house(Kind::Planner, split, index, n, 11, &cfg).unwrap().into_planner().unwrap();
+        let world = World::new(generate_split(split, index).unwrap()).unwrap();
+        let nav = world.nav();
+        let dev = Device::Cpu;
+        let batch = planner_batch(&s, &(0..n).collect::<Vec<_>>(), &vec![false; n], &dev).unwrap();
+        let want: Vec<Vec<f32>> =
+            batch.input.maps.iter().map(|m| m.flatten_all().unwrap().to_vec1().unwrap()).collect();
+        let per = s.classes * s.cells * s.cells;
+        let states: Vec<State> = nav.free_states().collect();
+        for i in 0..n {
+            let target = Category::from_class_id(s.targets[i]).unwrap();
+            let goals = world.goals(target, cfg.planner_goal, &cfg.camera()).unwrap();
+            let obs: Vec<(&Scene, State, u8)> =
+                states.iter().map(|&st| (world.scene().as_ref(), st, s.targets[i])).collect();
+            let mut found = false;
+            for (chunk, sts) in obs.chunks(256).zip(states.chunks(256)) {
+                let input = observe(chunk, s.classes, s.cells, &WIDE_SCALES, &dev).unwrap();
+                let got: Vec<Vec<f32>> =
+                    input.maps.iter().map(|m| m.flatten_all().unwrap().to_vec1().unwrap()).collect();
+                for (k, &st) in sts.iter().enumerate() {
+                    let same = (0..3).all(|sc| got[sc][k * per..(k + 1) * per] == want[sc][i * per..(i + 1) * per]);
+                    if !same {
+                        continue;
+                    }
+                    let opt: Vec<u8> = {
+                        let mut f = vec![0u8; NUM_ACTIONS];
+                        for a in goals.oracle.optimal_actions(nav, st) {
+                            f[a.index()] = 1;
+                        }
+                        f
+                    };
+                    if opt == s.optimal[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS] {
+                        found = true;
+                        let t = input.target.to_vec2::<f32>().unwrap();
+                        assert_eq!(t[k][usize::from(s.targets[i])], 1.0);
+                    }
+                }
+            }
+            assert!(found, "sample {i}: no state of the house is observed as the dataset recorded it");
+        }
+    }
+
+    #[test]
+    fn a_planner_of_other_scales_than_its_dataset_is_refused() {
+        let thesis = SampleConfig::default();
+        let wide = PlannerConfig { scale_extents_m: WIDE_SCALES.to_vec(), ..PlannerConfig::default() };
+        assert!(check_extents(&thesis, &wide).is_err());
+        assert!(check_extents(&thesis, &PlannerConfig::default()).is_ok());
+        let wide_data = SampleConfig { planner_extents_m: WIDE_SCALES, ..SampleConfig::default() };
+        assert!(check_extents(&wide_data, &wide).is_ok());
+    }
 }

@@ -112,6 +112,7 @@ pub fn default_run(kind: Kind, data: PathBuf, out: PathBuf) -> RunConfig {
         net: NetConfig::default_for(kind),
         train: TrainConfig::default(),
         val,
+        test: ValConfig::test(),
         episodes: EpisodeOptions::default(),
     }
 }
@@ -171,10 +172,20 @@ impl PretrainConfig {
     }
 }
 
+/// The planner presets' map sides in metres (the thesis's are 4, 2 and 1 m). The generated houses
+/// are up to ~10 m a side, so a 16 m egocentric map shows the whole house from anywhere: the
+/// target is in the planner's view from the start, and value iteration can plan to it. With the
+/// thesis's 4 m the target is out of sight from most starts (30+ moves away) and a memoryless
+/// planner can only guess.
+pub const WIDE_SCALES: [f32; 3] = [16.0, 8.0, 4.0];
+
 /// The plan of a preset for a network, writing into `out`.
 pub fn plan(kind: Kind, preset: Preset, out: &Path) -> Plan {
     let data = out.join("data");
-    let sample = SampleConfig::default();
+    let mut sample = SampleConfig::default();
+    if kind == Kind::Planner {
+        sample.planner_extents_m = WIDE_SCALES;
+    }
     let dataset = |houses, samples_per_house| DatasetSpec {
         kind,
         split: Split::Train,
@@ -198,29 +209,29 @@ pub fn plan(kind: Kind, preset: Preset, out: &Path) -> Plan {
                 ..TrainConfig::default()
             };
             run.val = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::default() };
+            run.test = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::test() };
             if quick { dataset(60, 100) } else { dataset(200, 100) }
         }
         Kind::Segmenter => {
             run.net = NetConfig::Segmenter(SegmenterConfig::default());
             run.train = TrainConfig {
-                steps: if quick { 2600 } else { 10000 },
+                steps: if quick { 3000 } else { 10000 },
                 batch: 32,
                 lr: 2e-3,
-                eval_every: if quick { 650 } else { 1000 },
-                checkpoint_every: if quick { 650 } else { 1000 },
+                eval_every: if quick { 750 } else { 1000 },
+                checkpoint_every: if quick { 750 } else { 1000 },
                 class_balance: 0.5,
                 ..TrainConfig::default()
             };
             run.val = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::default() };
-            if quick { dataset(80, 80) } else { dataset(200, 100) }
+            run.test = ValConfig { houses: 10, samples_per_house: 50, ..ValConfig::test() };
+            // quick: more houses with fewer views each (the held-out houses are new layouts)
+            if quick { dataset(160, 50) } else { dataset(200, 100) }
         }
         Kind::Planner => {
-            // quick: a narrower fuser and 10 value iterations per scale (default 32 and 15)
-            run.net = NetConfig::Planner(if quick {
-                PlannerConfig { fuser_hidden: 16, vi_iterations: 10, ..PlannerConfig::default() }
-            } else {
-                PlannerConfig::default()
-            });
+            // wide scales (see WIDE_SCALES); quick: a narrower fuser (default 32)
+            let wide = PlannerConfig { scale_extents_m: WIDE_SCALES.to_vec(), ..PlannerConfig::default() };
+            run.net = NetConfig::Planner(if quick { PlannerConfig { fuser_hidden: 16, ..wide } } else { wide });
             run.train = TrainConfig {
                 steps: if quick { 600 } else { 6000 },
                 batch: 32,
@@ -230,6 +241,7 @@ pub fn plan(kind: Kind, preset: Preset, out: &Path) -> Plan {
                 ..TrainConfig::default()
             };
             run.val = ValConfig { houses: 10, samples_per_house: 60, ..ValConfig::default() };
+            run.test = ValConfig { houses: 10, ..ValConfig::test() };
             run.episodes = EpisodeOptions { count: if quick { 40 } else { 200 }, ..EpisodeOptions::default() };
             if quick { dataset(20, 300) } else { dataset(80, 400) }
         }

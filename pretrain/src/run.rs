@@ -19,7 +19,7 @@ use cogmap_models::nets::{Mapper, MapperConfig, Model, Planner, PlannerConfig, S
 use cogmap_rollout::eval::{
     EpisodeRecord, EpisodeSpec, EvalReport, Harness, Lockstep, RandomAgent, Streams, round_robin,
 };
-use cogmap_sim::episode::{EpisodeConfig, World};
+use cogmap_sim::episode::{EpisodeConfig, TargetSet, World};
 use cogmap_sim::procgen::generate_split;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -99,6 +99,18 @@ pub struct ValConfig {
     pub seed: u64,
 }
 
+impl ValConfig {
+    /// No test houses; `houses` turns them on (split `test`, a seed of its own).
+    pub fn test() -> Self {
+        Self { houses: 0, split: Split::Test, seed: 1_000_033, ..Self::default() }
+    }
+
+    /// The house indices.
+    pub fn house_indices(&self) -> Vec<u64> {
+        (self.first_house..self.first_house + self.houses as u64).collect()
+    }
+}
+
 impl Default for ValConfig {
     fn default() -> Self {
         Self { houses: 8, first_house: 0, split: Split::Val, samples_per_house: 64, seed: 1_000_003 }
@@ -159,6 +171,10 @@ pub struct RunConfig {
     pub train: TrainConfig,
     /// Held-out validation houses.
     pub val: ValConfig,
+    /// Held-out test houses, measured once after training (`houses = 0`: none); tune on `val`,
+    /// report `test`.
+    #[serde(default = "ValConfig::test")]
+    pub test: ValConfig,
     /// Planner episodes.
     pub episodes: EpisodeOptions,
 }
@@ -271,6 +287,9 @@ fn prepare(cfg: &RunConfig) -> Result<(Dataset, RunRecord)> {
     cfg.train.validate()?;
     cfg.episodes.validate()?;
     let ds = open_dataset(&cfg.data, cfg.net.kind())?;
+    if let NetConfig::Planner(p) = &cfg.net {
+        crate::planner::check_extents(&ds.spec().sample, p)?;
+    }
     let record = RunRecord {
         net: cfg.net.clone(),
         data_spec: ds.spec().clone(),
@@ -290,6 +309,11 @@ pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
     let spec = record.data_spec.clone();
     let train_samples = ds.load_all()?;
     let val_samples = validation_samples(kind, &cfg.val, &spec.sample, progress)?;
+    let test_samples = if cfg.test.houses > 0 && kind != Kind::Planner {
+        Some(validation_samples(kind, &cfg.test, &spec.sample, progress)?)
+    } else {
+        None
+    };
     std::fs::create_dir_all(&cfg.out).map_err(io(&cfg.out))?;
     write_json(&cfg.out.join(RUN_FILE), &record)?;
     let device = Device::Cpu;
@@ -304,7 +328,14 @@ pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
             let task = mapper::MapperTask { train, val, device: device.clone() };
             let model = Model::<Mapper>::new(net, cfg.train.seed, &device)?;
             let trained = train_and_draw(&task, &model, cfg, &ckpt, &options, progress)?;
-            metrics_json(&trained, &["mean_iou", "pixel_accuracy"])
+            let mut out = metrics_json(&trained, &["mean_iou", "pixel_accuracy"]);
+            if let Some(t) = test_samples {
+                let test = t.into_mapper()?;
+                mapper::check_fit(&test, net, "test set")?;
+                let task = mapper::MapperTask { train: Default::default(), val: test, device: device.clone() };
+                insert_test(&mut out, task.validate(&model.net)?);
+            }
+            out
         }
         NetConfig::Segmenter(net) => {
             let (train, val) = (train_samples.into_segmenter()?, val_samples.into_segmenter()?);
@@ -321,7 +352,14 @@ pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
                 segmenter::SegmenterTask { train, val, classes: net.num_classes, weights, device: device.clone() };
             let model = Model::<Segmenter>::new(net, cfg.train.seed, &device)?;
             let trained = train_and_draw(&task, &model, cfg, &ckpt, &options, progress)?;
-            metrics_json(&trained, &["mean_iou", "pixel_accuracy"])
+            let mut out = metrics_json(&trained, &["mean_iou", "pixel_accuracy"]);
+            if let Some(t) = test_samples {
+                let test = t.into_segmenter()?;
+                segmenter::check_fit(&test, net, "test set")?;
+                let task = segmenter::SegmenterTask { val: test, train: Default::default(), ..task };
+                insert_test(&mut out, task.validate(&model.net)?);
+            }
+            out
         }
         NetConfig::Planner(net) => {
             let (train, val) = (train_samples.into_planner()?, val_samples.into_planner()?);
@@ -331,7 +369,12 @@ pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
             let model = Model::<Planner>::new(net, cfg.train.seed, &device)?;
             crate::planner::damp_value_iteration(&model, VI_INIT_DAMPING)?;
             let trained = train_and_draw(&task, &model, cfg, &ckpt, &options, progress)?;
-            let mut out = evaluate_planner(&model.net, &spec, cfg, &device, progress)?;
+            // no episodes: a run whose planner is evaluated elsewhere (the chapter 4 study)
+            let mut out = if cfg.episodes.count == 0 {
+                json!({})
+            } else {
+                evaluate_planner(&model.net, &spec, cfg, &device, progress)?
+            };
             if let Some(obj) = out.as_object_mut()
                 && let Some(v) = trained.history.last_val()
             {
@@ -354,6 +397,16 @@ pub fn run(cfg: &RunConfig, progress: &mut dyn Progress) -> Result<Value> {
     Ok(result)
 }
 
+/// Adds the test houses' metrics to a result (`test`, and `test_mean_iou` when there is one).
+fn insert_test(out: &mut Value, metrics: crate::trainer::Metrics) {
+    if let Some(obj) = out.as_object_mut() {
+        if let Some(m) = metrics.get("mean_iou") {
+            obj.insert("test_mean_iou".into(), json!(round4(*m)));
+        }
+        obj.insert("test".into(), json!(metrics));
+    }
+}
+
 fn metrics_json(trained: &Trained, keys: &[&str]) -> Value {
     let mut out = serde_json::Map::new();
     if let Some(v) = trained.history.last_val() {
@@ -370,7 +423,7 @@ fn metrics_json(trained: &Trained, keys: &[&str]) -> Value {
     Value::Object(out)
 }
 
-fn round4(v: f64) -> f64 {
+pub(crate) fn round4(v: f64) -> f64 {
     (v * 1e4).round() / 1e4
 }
 
@@ -437,7 +490,7 @@ fn streams(seed: u64, episodes: usize) -> Streams {
 
 /// Runs one setting: planner (greedy and sampled) and random policy on the same episodes, and the
 /// planner's action accuracy on the states of the episodes' shortest paths.
-fn planner_setting(
+pub(crate) fn planner_setting(
     net: &Planner,
     harness: &Harness<'_>,
     (name, specs): (&str, &[EpisodeSpec]),
@@ -497,10 +550,20 @@ pub fn setting_episodes(
 
 /// The harness of the planner's episodes: all of a setting step together.
 pub fn harness<'a>(worlds: &'a [Arc<World>], spec: &DatasetSpec, opts: &EpisodeOptions) -> Harness<'a> {
+    harness_for(worlds, spec, opts, TargetSet::Any)
+}
+
+/// [`harness`] with episodes whose targets are drawn from `targets`.
+pub fn harness_for<'a>(
+    worlds: &'a [Arc<World>],
+    spec: &DatasetSpec,
+    opts: &EpisodeOptions,
+    targets: TargetSet,
+) -> Harness<'a> {
     Harness {
         worlds,
         camera: spec.sample.camera(),
-        episode: EpisodeConfig { max_steps: opts.max_steps, ..EpisodeConfig::default() },
+        episode: EpisodeConfig { max_steps: opts.max_steps, targets, ..EpisodeConfig::default() },
         lockstep: Lockstep::All,
         record_paths: true,
     }
@@ -517,11 +580,15 @@ fn evaluate_planner(
 ) -> Result<Value> {
     let opts = &cfg.episodes;
     let train_houses: Vec<u64> = spec.house_indices().collect();
-    let val_houses: Vec<u64> = (cfg.val.first_house..cfg.val.first_house + cfg.val.houses as u64).collect();
-    let settings = [
+    let val_houses = cfg.val.house_indices();
+    let test_houses = cfg.test.house_indices();
+    let mut settings = vec![
         ("train_houses", spec.split, &train_houses, mix(opts.seed, 1)),
         ("heldout_houses", cfg.val.split, &val_houses, mix(opts.seed, 2)),
     ];
+    if !test_houses.is_empty() {
+        settings.push(("test_houses", cfg.test.split, &test_houses, mix(opts.seed, 3)));
+    }
     let mut out = serde_json::Map::new();
     let mut drawn = Vec::new();
     for (name, split, houses, seed) in settings {

@@ -124,6 +124,7 @@ fn tiny_run(kind: Kind, data: &Path, out: &Path) -> RunConfig {
         net,
         train: TrainConfig { steps: 6, batch: 4, eval_every: 3, checkpoint_every: 3, ..tiny_train(6) },
         val: ValConfig { houses: 1, samples_per_house: 8, ..ValConfig::default() },
+        test: ValConfig { houses: 1, samples_per_house: 4, ..ValConfig::test() },
         episodes: EpisodeOptions { count: 2, max_steps: 20, draw: 1, seed: 4, temperature: 1.0 },
     }
 }

@@ -123,8 +123,14 @@ pub fn semantic_map(scene: &Scene, pose: Pose, spec: MapSpec, out: &mut [u8]) {
 
 /// The 3 semantic maps of chapter 4 (`SEMANTIC_SCALES`), each `cells` a side, concatenated.
 pub fn semantic_pyramid(scene: &Scene, pose: Pose, cells: usize, out: &mut [u8]) {
+    semantic_pyramid_at(scene, pose, cells, &SEMANTIC_SCALES, out);
+}
+
+/// Semantic maps of any sides `extents` (metres, one map each), each `cells` a side,
+/// concatenated: a planner that sees farther than chapter 4's 4 m.
+pub fn semantic_pyramid_at(scene: &Scene, pose: Pose, cells: usize, extents: &[f32], out: &mut [u8]) {
     let one = cells * cells * num_classes();
-    for (s, extent) in SEMANTIC_SCALES.iter().enumerate() {
+    for (s, extent) in extents.iter().enumerate() {
         if let Some(part) = out.get_mut(s * one..(s + 1) * one) {
             semantic_map(scene, pose, MapSpec { extent: *extent, cells }, part);
         }

@@ -180,10 +180,8 @@ impl Ch4Config {
         let (s1, s2) = (s1.unwrap_or((Split::Train, vec![0])), s2.unwrap_or((Split::Train, vec![0])));
         let trained = TargetSet::Only(self.trained_targets.clone());
         let new = TargetSet::Except(self.trained_targets.clone());
+        // setting 2's new scenes first: the headline cell is measured first when a run is cut short
         vec![
-            Cell { name: "s1_trained_targets", setting: 1, split: s1.0, houses: s1.1.clone(), targets: trained },
-            Cell { name: "s1_new_targets", setting: 1, split: s1.0, houses: s1.1, targets: new },
-            Cell { name: "s2_trained_scenes", setting: 2, split: s2.0, houses: s2.1, targets: TargetSet::Any },
             Cell {
                 name: "s2_new_scenes",
                 setting: 2,
@@ -191,6 +189,9 @@ impl Ch4Config {
                 houses: self.new_scenes.house_indices(),
                 targets: TargetSet::Any,
             },
+            Cell { name: "s2_trained_scenes", setting: 2, split: s2.0, houses: s2.1, targets: TargetSet::Any },
+            Cell { name: "s1_new_targets", setting: 1, split: s1.0, houses: s1.1.clone(), targets: new },
+            Cell { name: "s1_trained_targets", setting: 1, split: s1.0, houses: s1.1, targets: trained },
         ]
     }
 

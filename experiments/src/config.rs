@@ -257,7 +257,7 @@ mod tests {
     #[test]
     fn the_policy_core_and_timeout_bootstrapping_are_config_keys() {
         use cogmap_models::nets::Core;
-        let text = to_toml(&Preset::by_name("quick").unwrap()).unwrap();
+        let text = to_toml(&Preset::by_name("tiny").unwrap()).unwrap();
         for key in
             ["[learner.policy.core]", "kind = \"feedforward\"", "prev_action = false", "bootstrap_timeouts = true"]
         {
@@ -269,13 +269,13 @@ mod tests {
             set("learner.policy.prev_action=true"),
             set("learner.bootstrap_timeouts=false"),
         ];
-        let p = resolve(&Source::Preset("quick".into()), &sets).unwrap();
+        let p = resolve(&Source::Preset("tiny".into()), &sets).unwrap();
         assert_eq!(p.learner.policy.core, Core::Gru { hidden: 64 });
         assert!(p.learner.policy.prev_action && !p.learner.bootstrap_timeouts);
-        assert!(resolve(&Source::Preset("quick".into()), &sets[..1]).is_err(), "a GRU needs its size");
-        let e = err(&Source::Preset("quick".into()), &["learner.policy.core.kind=lstm"]);
+        assert!(resolve(&Source::Preset("tiny".into()), &sets[..1]).is_err(), "a GRU needs its size");
+        let e = err(&Source::Preset("tiny".into()), &["learner.policy.core.kind=lstm"]);
         assert!(e.contains("learner.policy.core"), "{e}");
-        let mut old = to_table(&Preset::by_name("quick").unwrap()).unwrap();
+        let mut old = to_table(&Preset::by_name("tiny").unwrap()).unwrap();
         let learner = old.get_mut("learner").and_then(|l| l.as_table_mut()).unwrap();
         learner.remove("bootstrap_timeouts");
         let policy = learner.get_mut("policy").and_then(|l| l.as_table_mut()).unwrap();
@@ -283,7 +283,10 @@ mod tests {
             policy.remove(k);
         }
         let p: Preset = resolve_table(old, &[]).unwrap();
-        assert_eq!(p, Preset::by_name("quick").unwrap());
+        assert_eq!(p, Preset::by_name("tiny").unwrap());
+        // quick itself is recurrent
+        let quick = to_toml(&Preset::by_name("quick").unwrap()).unwrap();
+        assert!(quick.contains("kind = \"gru\"") && quick.contains("prev_action = true"), "{quick}");
     }
 
     #[test]

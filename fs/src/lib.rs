@@ -8,11 +8,21 @@ use std::path::Path;
 /// Writes `bytes` to `path` atomically: a uniquely named temporary file `.{name}.XXXXXX.tmp` in
 /// the same directory, written, synced to disk, then renamed over `path`. On failure the temporary
 /// file is removed and `path` is left as it was. Any number of writers, in one process or several,
-/// may write the same path at once: each succeeds and the last rename wins.
+/// may write the same path at once: each succeeds and the last rename wins. The file gets the
+/// permissions `File::create` would give it (0o666 less the umask), not the temporary file's
+/// owner-only ones.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let mut tmp = tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".tmp").tempfile_in(dir)?;
+    let prefix = format!(".{name}.");
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(".tmp");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        builder.permissions(std::fs::Permissions::from_mode(0o666));
+    }
+    let mut tmp = builder.tempfile_in(dir)?;
     tmp.write_all(bytes)?;
     tmp.as_file().sync_all()?;
     tmp.persist(path).map_err(|e| e.error)?;
@@ -44,6 +54,15 @@ mod tests {
         write_atomic(&path, b"new contents").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"new contents");
         assert_eq!(names(dir.path()), ["a.json"]);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            // readable by others as a plain `File::create` under the usual umasks
+            let created = dir.path().join("plain");
+            std::fs::write(&created, b"x").unwrap();
+            let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode(&path), mode(&created));
+        }
     }
 
     #[test]

@@ -20,11 +20,12 @@ use cogmap_env_server::ipc::{IpcClientOptions, IpcEnvClient, ObservationView};
 use cogmap_env_server::pool::{self, HouseSource, Observation};
 use cogmap_models::nets::{PolicyConfig, PolicyVariant};
 use cogmap_rollout::EpisodeSummary;
+use cogmap_rollout::memory::MemoryMaps;
 use cogmap_rollout::obs::{ObsError, PlaneSpec, ground_truth};
 use cogmap_rollout::predicted::{Predictor, PredictorPaths, ViewsRef};
 use cogmap_sim::category::num_classes;
 use cogmap_sim::episode::{Env, EpisodeConfig};
-use cogmap_sim::nav::Action;
+use cogmap_sim::nav::{Action, State};
 use cogmap_sim::procgen::Split;
 use cogmap_sim::seed::splitmix64;
 use cogmap_transport::Reconnect;
@@ -93,6 +94,9 @@ pub struct LocalEnvs {
     policy: PolicyConfig,
     obs: PlaneSpec,
     predictor: Option<Arc<Predictor>>,
+    /// The policy's memory map of each environment (`Err`: its configuration is refused, which
+    /// the first observation reports).
+    memory: Result<Option<MemoryMaps>, ObsError>,
 }
 
 impl fmt::Debug for LocalEnvs {
@@ -107,20 +111,28 @@ impl fmt::Debug for LocalEnvs {
 impl LocalEnvs {
     /// A batch over `envs`, observed for `policy` as `obs` says (ground truth).
     pub fn new(envs: Vec<Env>, policy: PolicyConfig, obs: PlaneSpec) -> Self {
-        Self { envs, policy, obs, predictor: None }
+        let memory = MemoryMaps::new(&policy, &obs);
+        Self { envs, policy, obs, predictor: None, memory }
     }
 
     /// A batch over `envs` whose planes `predictor` makes from the rendered cross-views (it must
     /// have been loaded for `policy`).
     pub fn predicted(envs: Vec<Env>, policy: PolicyConfig, obs: PlaneSpec, predictor: Arc<Predictor>) -> Self {
-        Self { envs, policy, obs, predictor: Some(predictor) }
+        let memory = MemoryMaps::new(&policy, &obs);
+        Self { envs, policy, obs, predictor: Some(predictor), memory }
     }
 
-    fn planes(&self) -> Result<Vec<Planes>, ActorError> {
-        match &self.predictor {
-            Some(p) => Ok(p.predict_envs(&self.envs)?),
-            None => Ok(self.envs.iter().map(|e| ground_truth(e, &self.policy, &self.obs)).collect::<Result<_, _>>()?),
+    fn planes(&mut self) -> Result<Vec<Planes>, ActorError> {
+        let mut planes = match &self.predictor {
+            Some(p) => p.predict_envs(&self.envs)?,
+            None => self.envs.iter().map(|e| ground_truth(e, &self.policy, &self.obs)).collect::<Result<_, _>>()?,
+        };
+        if let Some(maps) = self.memory.as_mut().map_err(|e| e.clone())? {
+            for (i, (e, p)) in self.envs.iter().zip(&mut planes).enumerate() {
+                maps.observe(i, e.episode(), e.state(), p)?;
+            }
         }
+        Ok(planes)
     }
 
     /// The environments.
@@ -243,6 +255,8 @@ struct Server {
     conn: Option<Conn>,
     ids: Vec<u64>,
     tracks: Vec<Track>,
+    /// The memory maps of its environments.
+    memory: Option<MemoryMaps>,
     /// Creations so far (they seed the episodes differently).
     created: u64,
 }
@@ -338,6 +352,7 @@ impl RemoteEnvs {
             )));
         }
         let spec = remote_spec(&cfg.policy, &cfg.obs, predictor.is_some())?;
+        let memory = MemoryMaps::new(&cfg.policy, &cfg.obs)?;
         let rt = if cfg.servers.iter().any(|s| matches!(s, EnvServerAddr::Grpc(_))) {
             Some(
                 tokio::runtime::Builder::new_multi_thread()
@@ -365,6 +380,7 @@ impl RemoteEnvs {
                     conn: None,
                     ids: Vec::new(),
                     tracks: Vec::new(),
+                    memory: memory.clone(),
                     created: 0,
                 };
                 first += count;
@@ -457,7 +473,12 @@ impl RemoteEnvs {
             return Err(err(ClientError::Protocol(format!("{} observations for {} environments", obs.len(), s.count))));
         }
         let refs: Vec<ObsRef<'_>> = obs.iter().map(ObsRef::of).collect();
-        let planes = planes_batch(&refs, &self.cfg.policy, &self.cfg.obs, self.predictor.as_deref())?;
+        let mut planes = planes_batch(&refs, &self.cfg.policy, &self.cfg.obs, self.predictor.as_deref())?;
+        if let Some(maps) = &mut s.memory {
+            // New environments: episode counters may repeat the old ones'.
+            maps.reset_all();
+            remember(maps, &refs, &mut planes)?;
+        }
         s.tracks = refs.iter().map(Track::start).collect();
         s.ids = obs.iter().map(|o| o.env_id).collect();
         s.conn = Some(conn);
@@ -481,7 +502,7 @@ fn step_server(
     actions: &[u32],
     planer: Planer<'_>,
 ) -> Result<Result<Vec<Transition>, ActorError>, ClientError> {
-    let Server { conn, ids, tracks, .. } = s;
+    let Server { conn, ids, tracks, memory, .. } = s;
     match conn {
         Some(Conn::Ipc(c)) => c
             .step_with(ids, actions, |views: &[ObservationView<'_>]| {
@@ -492,21 +513,37 @@ fn step_server(
                         tracks.len()
                     )));
                 }
-                convert(&views.iter().map(ObsRef::view).collect::<Vec<_>>(), tracks, planer)
+                convert(&views.iter().map(ObsRef::view).collect::<Vec<_>>(), tracks, memory, planer)
             })
             .map_err(ClientError::from),
         Some(Conn::Grpc(c)) => {
             let rt = rt.ok_or_else(|| ClientError::Protocol("no gRPC runtime".into()))?;
             let obs = rt.block_on(c.step(ids, actions))?;
-            Ok(convert(&obs.iter().map(ObsRef::of).collect::<Vec<_>>(), tracks, planer))
+            Ok(convert(&obs.iter().map(ObsRef::of).collect::<Vec<_>>(), tracks, memory, planer))
         }
         None => Err(ClientError::Disconnected("not connected".into())),
     }
 }
 
+/// Adds each observation to its environment's memory map and its memory plane to its planes.
+fn remember(maps: &mut MemoryMaps, views: &[ObsRef<'_>], planes: &mut [Planes]) -> Result<(), ObsError> {
+    for (i, (o, p)) in views.iter().zip(planes).enumerate() {
+        maps.observe(i, o.episode, o.agent, p)?;
+    }
+    Ok(())
+}
+
 /// The transitions of one server's observations, accounting the episodes in `tracks`.
-fn convert(views: &[ObsRef<'_>], tracks: &mut [Track], planer: Planer<'_>) -> Result<Vec<Transition>, ActorError> {
-    let planes = planes_batch(views, planer.policy, planer.spec, planer.predictor)?;
+fn convert(
+    views: &[ObsRef<'_>],
+    tracks: &mut [Track],
+    memory: &mut Option<MemoryMaps>,
+    planer: Planer<'_>,
+) -> Result<Vec<Transition>, ActorError> {
+    let mut planes = planes_batch(views, planer.policy, planer.spec, planer.predictor)?;
+    if let Some(maps) = memory {
+        remember(maps, views, &mut planes)?;
+    }
     Ok(views
         .iter()
         .zip(tracks.iter_mut())
@@ -653,6 +690,10 @@ pub fn remote_spec(policy: &PolicyConfig, obs: &PlaneSpec, predicted: bool) -> R
 /// An env-server observation, owned (gRPC) or read in place from shared memory (iceoryx2).
 #[derive(Clone, Copy, Debug)]
 pub struct ObsRef<'a> {
+    /// The environment's episode counter (of the possibly new episode).
+    pub episode: u64,
+    /// The agent's state (in the possibly new episode).
+    pub agent: State,
     /// Steps taken in the (possibly new) episode.
     pub step: u32,
     /// Reward of the step.
@@ -712,6 +753,8 @@ impl<'a> ObsRef<'a> {
     /// A view of an owned observation.
     pub fn of(o: &'a Observation) -> Self {
         ObsRef {
+            episode: o.episode,
+            agent: o.agent,
             step: o.step,
             reward: o.reward,
             done: o.done,
@@ -732,6 +775,8 @@ impl<'a> ObsRef<'a> {
     /// A view of an observation in shared memory.
     pub fn view(o: &ObservationView<'a>) -> Self {
         ObsRef {
+            episode: o.episode,
+            agent: o.agent,
             step: o.step,
             reward: o.reward,
             done: o.done,

@@ -176,8 +176,8 @@ fn recurrent_chunks_replay_to_the_actors_values() {
             let h0 = batch.initial_state(&Device::Cpu).unwrap();
             // The first 5 rows only, so that the returned state is the one after step 4.
             let rows = |t: &candle_core::Tensor| t.narrow(0, 0, 5).unwrap();
-            let cogmap_models::nets::PolicyInput::Ours { map, mask } = input else { panic!() };
-            let input = cogmap_models::nets::PolicyInput::Ours { map: rows(&map), mask: rows(&mask) };
+            let cogmap_models::nets::PolicyInput::Ours { map, mask, .. } = input else { panic!() };
+            let input = cogmap_models::nets::PolicyInput::Ours { map: rows(&map), mask: rows(&mask), memory: None };
             let prev = PrevInputs { actions: &batch.prev_actions[..5], rewards: &batch.prev_rewards[..5] };
             let (out, h) = model.net.forward_seq(&input, 5, &prev, &batch.starts[..5], &h0).unwrap();
             let values = out.value.to_vec1::<f32>().unwrap();

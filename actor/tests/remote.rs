@@ -16,7 +16,9 @@ use cogmap_actor::{
 use cogmap_env_server::grpc::{ServerConfig, serve_grpc};
 use cogmap_env_server::ipc::{IpcError, serve_ipc};
 use cogmap_env_server::pool::{EnvPool, PoolConfig};
-use cogmap_models::nets::{Mapper, MapperConfig, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig};
+use cogmap_models::nets::{
+    Mapper, MapperConfig, MemoryMap, Model, PolicyConfig, PolicyVariant, Segmenter, SegmenterConfig,
+};
 use cogmap_rollout::eval::load_houses;
 use cogmap_rollout::obs::PlaneSpec;
 use cogmap_rollout::predicted::{Predictor, PredictorPaths};
@@ -203,6 +205,8 @@ fn variants() -> Vec<PolicyConfig> {
         PolicyConfig::tiny(PolicyVariant::Ours),
         PolicyConfig::tiny(PolicyVariant::Aop),
         PolicyConfig { seg_classes: num_classes(), ..PolicyConfig::tiny(PolicyVariant::Gaple) },
+        // The memory map accumulates over episodes that end and start again.
+        PolicyConfig { memory: Some(MemoryMap { cells: 8, scale: 2 }), ..PolicyConfig::tiny(PolicyVariant::Ours) },
     ]
 }
 

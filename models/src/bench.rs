@@ -333,6 +333,7 @@ fn net_case(net: NetKind, batch: usize, seed: u64) -> Result<NetCase, BenchError
             let input = PolicyInput::Ours {
                 map: uniform(&mut rng, &[batch, 1, cfg.map_size, cfg.map_size])?.round()?,
                 mask: uniform(&mut rng, &[batch, 1, cfg.image_size, cfg.image_size])?.round()?,
+                memory: None,
             };
             let y = labels(&mut rng, batch, cfg.num_actions, &[batch])?;
             NetCase {

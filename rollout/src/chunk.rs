@@ -1245,7 +1245,7 @@ mod tests {
         assert_eq!(row(3 * 2 + 1), &b.planes[1].data[3 * n..]);
         assert_eq!(row(2), &a.planes[1].data[n..2 * n]);
         let input = batch.input(cfg.variant, &Device::Cpu).unwrap();
-        let PolicyInput::Ours { map, mask } = input else { panic!("variant") };
+        let PolicyInput::Ours { map, mask, .. } = input else { panic!("variant") };
         assert_eq!(map.dims(), [8, 1, 8, 8]);
         assert_eq!(mask.dims(), [8, 1, 16, 16]);
         let c = Chunk::synthetic(&cfg, 4, 12);

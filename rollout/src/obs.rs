@@ -11,6 +11,9 @@
 //! - `Gaple`: `seg` = the front view's semantic classes one-hot, and `depth` = metres divided by
 //!   [`PlaneSpec::depth_max`], clamped to [0, 1].
 //!
+//! With a memory map ([`PolicyConfig::memory`]) `Ours` has a third plane, which
+//! [`crate::memory::MemoryMaps`] appends to the two made here.
+//!
 //! Image planes are rendered with the environment's own camera, which must be `image_size`
 //! pixels square.
 
@@ -150,13 +153,19 @@ pub fn batch_input(
 }
 
 /// Wraps the planes of a variant (in [`PolicyConfig::inputs`] order) as its [`PolicyInput`];
-/// refuses another number of planes.
+/// refuses another number of planes (two, or three for `Ours` with its memory map).
 pub fn policy_input(variant: PolicyVariant, planes: Vec<Tensor>) -> candle_core::Result<PolicyInput> {
-    let Ok([a, b]) = <[Tensor; 2]>::try_from(planes) else {
-        candle_core::bail!("policy input: {variant:?} takes 2 planes");
+    let count = planes.len();
+    let mut planes = planes.into_iter();
+    let (Some(a), Some(b)) = (planes.next(), planes.next()) else {
+        candle_core::bail!("policy input: {variant:?} takes 2 planes, not {count}");
     };
+    let memory = planes.next();
+    if planes.next().is_some() || (memory.is_some() && variant != PolicyVariant::Ours) {
+        candle_core::bail!("policy input: {variant:?} takes 2 planes (3 with a memory map), not {count}");
+    }
     Ok(match variant {
-        PolicyVariant::Ours => PolicyInput::Ours { map: a, mask: b },
+        PolicyVariant::Ours => PolicyInput::Ours { map: a, mask: b, memory },
         PolicyVariant::Aop => PolicyInput::Aop { rgb: a, mask: b },
         PolicyVariant::Gaple => PolicyInput::Gaple { segmentation: a, depth: b },
     })
@@ -214,7 +223,7 @@ mod tests {
             e.target_pixels()
         );
         let input = batch_input(&cfg, &[ground_truth(&e, &cfg, &PlaneSpec::default()).unwrap()], &Device::Cpu).unwrap();
-        let PolicyInput::Ours { map, mask } = input else { panic!("variant") };
+        let PolicyInput::Ours { map, mask, .. } = input else { panic!("variant") };
         assert_eq!((map.dims(), mask.dims()), ([1, 1, 32, 32].as_slice(), [1, 1, 32, 32].as_slice()));
     }
 

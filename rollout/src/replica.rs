@@ -195,6 +195,7 @@ mod tests {
         let x = |b: usize, v: f32| PolicyInput::Ours {
             map: Tensor::full(v, (b, 1, 8, 8), &Device::Cpu).unwrap(),
             mask: Tensor::full(v, (b, 1, 16, 16), &Device::Cpu).unwrap(),
+            memory: None,
         };
         let fresh = m.net.forward(&x(1, 0.5)).unwrap().logits.to_vec2::<f32>().unwrap();
         let first = mem.step(&m.net, &x(2, 0.5), &[0, 1]).unwrap().logits.to_vec2::<f32>().unwrap();

@@ -30,7 +30,10 @@ use crate::optim::OptimizerState;
 
 pub use mapper::{Mapper, MapperConfig, ViewFusion};
 pub use planner::{FuserKind, Planner, PlannerConfig, PlannerHead, PlannerInput, PlannerOutput, ValueIteration};
-pub use policy::{Core, GruCell, Policy, PolicyConfig, PolicyInput, PolicyOutput, PolicyVariant, PrevInputs};
+pub use policy::{
+    Core, GruCell, MEMORY_CHANNELS, MemoryMap, Policy, PolicyConfig, PolicyInput, PolicyOutput, PolicyVariant,
+    PrevInputs,
+};
 pub use segmenter::{Segmenter, SegmenterConfig};
 
 /// The 6 discrete actions of the thesis (move forward/backward, rotate left/right, shift left/right).

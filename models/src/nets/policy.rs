@@ -52,6 +52,21 @@ pub enum Core {
     },
 }
 
+/// Channels of the memory plane: free space seen so far, area seen so far, cells visited.
+pub const MEMORY_CHANNELS: usize = 3;
+
+/// Shape of the egocentric memory map (after Gupta et al.'s Cognitive Mapping and Planning), an
+/// input of [`PolicyVariant::Ours`] that the observation side accumulates over an episode from
+/// the free-space maps and the exact pose changes (`cogmap_rollout::memory`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MemoryMap {
+    /// Cells per side, centred on the agent and aligned with its heading.
+    pub cells: usize,
+    /// Side of one cell in navigation-grid cells (0.2 m each).
+    pub scale: usize,
+}
+
 /// Sizes of the [`Policy`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +97,9 @@ pub struct PolicyConfig {
     /// Whether the core also sees the previous reward (0 at an episode's start).
     #[serde(default)]
     pub prev_reward: bool,
+    /// The egocentric memory map, a third input plane of [`PolicyVariant::Ours`] (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory: Option<MemoryMap>,
 }
 
 impl Default for PolicyConfig {
@@ -98,6 +116,7 @@ impl Default for PolicyConfig {
             core: Core::Feedforward,
             prev_action: false,
             prev_reward: false,
+            memory: None,
         }
     }
 }
@@ -130,13 +149,20 @@ impl PolicyConfig {
             core: Core::Feedforward,
             prev_action: false,
             prev_reward: false,
+            memory: None,
         }
     }
 
     /// (name, channels, side) of each input plane of the variant, in concatenation order.
     pub fn inputs(&self) -> Vec<(&'static str, usize, usize)> {
         match self.variant {
-            PolicyVariant::Ours => vec![("map", 1, self.map_size), ("mask", 1, self.image_size)],
+            PolicyVariant::Ours => {
+                let mut planes = vec![("map", 1, self.map_size), ("mask", 1, self.image_size)];
+                if let Some(m) = self.memory {
+                    planes.push(("memory", MEMORY_CHANNELS, m.cells));
+                }
+                planes
+            }
             PolicyVariant::Aop => vec![("rgb", self.rgb_channels, self.image_size), ("mask", 1, self.image_size)],
             PolicyVariant::Gaple => vec![("seg", self.seg_classes, self.image_size), ("depth", 1, self.image_size)],
         }
@@ -169,6 +195,18 @@ impl PolicyConfig {
         if self.core == (Core::Gru { hidden: 0 }) {
             bail!("policy: a GRU core needs at least one hidden unit");
         }
+        if let Some(m) = self.memory {
+            if self.variant != PolicyVariant::Ours {
+                bail!("policy: only the `ours` variant has a memory map (it accumulates the free-space map)");
+            }
+            if m.scale == 0 || m.cells * m.scale > 512 {
+                bail!(
+                    "policy: a memory map of {} cells of scale {} must be at most 512 grid cells across",
+                    m.cells,
+                    m.scale
+                );
+            }
+        }
         for (name, c, s) in self.inputs() {
             if c == 0 || s == 0 || !s.is_multiple_of(1 << n) {
                 bail!("policy: input `{name}` ({c} x {s} x {s}) must be non-empty with a side divisible by 2^{n}");
@@ -187,6 +225,8 @@ pub enum PolicyInput {
         map: Tensor,
         /// Target attention mask (B, 1, H, W), 1 = target pixel.
         mask: Tensor,
+        /// The memory map (B, [`MEMORY_CHANNELS`], C, C) when the policy has one.
+        memory: Option<Tensor>,
     },
     /// [`PolicyVariant::Aop`].
     Aop {
@@ -214,11 +254,13 @@ impl PolicyInput {
         }
     }
 
-    fn planes(&self) -> [&Tensor; 2] {
+    fn planes(&self) -> Vec<&Tensor> {
         match self {
-            Self::Ours { map, mask } => [map, mask],
-            Self::Aop { rgb, mask } => [rgb, mask],
-            Self::Gaple { segmentation, depth } => [segmentation, depth],
+            Self::Ours { map, mask, memory } => {
+                [Some(map), Some(mask), memory.as_ref()].into_iter().flatten().collect()
+            }
+            Self::Aop { rgb, mask } => vec![rgb, mask],
+            Self::Gaple { segmentation, depth } => vec![segmentation, depth],
         }
     }
 }
@@ -453,9 +495,13 @@ impl Policy {
         if input.variant() != self.cfg.variant {
             bail!("policy: a {:?} input for a {:?} policy", input.variant(), self.cfg.variant);
         }
+        let planes = input.planes();
+        if planes.len() != self.towers.len() {
+            bail!("policy: {} input planes for a policy of {}", planes.len(), self.towers.len());
+        }
         let mut feats = Vec::new();
         let mut batch = None;
-        for ((plane, (name, c, s)), tower) in input.planes().into_iter().zip(self.cfg.inputs()).zip(&self.towers) {
+        for ((plane, (name, c, s)), tower) in planes.into_iter().zip(self.cfg.inputs()).zip(&self.towers) {
             let (b, pc, h, w) = plane.dims4()?;
             if pc != c || h != s || w != s || batch.is_some_and(|x| x != b) {
                 bail!("policy: input `{name}` {:?}, expected (B, {c}, {s}, {s})", plane.dims());
@@ -502,11 +548,11 @@ mod tests {
 
     fn input(cfg: &PolicyConfig, b: usize, seed: u64) -> PolicyInput {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let [(_, c0, s0), (_, c1, s1)] = cfg.inputs()[..] else { panic!() };
-        let p0 = plane(&mut rng, b, c0, s0);
-        let p1 = plane(&mut rng, b, c1, s1);
+        let mut planes: Vec<Tensor> = cfg.inputs().into_iter().map(|(_, c, s)| plane(&mut rng, b, c, s)).collect();
+        let p2 = (planes.len() == 3).then(|| planes.remove(2));
+        let [p0, p1] = <[Tensor; 2]>::try_from(planes).unwrap();
         match cfg.variant {
-            PolicyVariant::Ours => PolicyInput::Ours { map: p0, mask: p1 },
+            PolicyVariant::Ours => PolicyInput::Ours { map: p0, mask: p1, memory: p2 },
             PolicyVariant::Aop => PolicyInput::Aop { rgb: p0, mask: p1 },
             PolicyVariant::Gaple => PolicyInput::Gaple { segmentation: p0, depth: p1 },
         }
@@ -527,6 +573,32 @@ mod tests {
         let m = Model::<Policy>::new(&PolicyConfig::tiny(PolicyVariant::Ours), 1, &Device::Cpu).unwrap();
         assert!(m.net.forward(&input(&PolicyConfig::tiny(PolicyVariant::Aop), 1, 0)).is_err());
         assert!(m.net.forward(&input(&PolicyConfig::default(), 1, 0)).is_err());
+    }
+
+    /// A memory map is a third tower on `ours`; its input moves the outputs, a missing or
+    /// mis-shaped memory plane is refused, and other variants cannot have one.
+    #[test]
+    fn the_memory_map_is_a_third_input_of_ours() {
+        let cfg =
+            PolicyConfig { memory: Some(MemoryMap { cells: 8, scale: 2 }), ..PolicyConfig::tiny(PolicyVariant::Ours) };
+        assert_eq!(cfg.inputs()[2], ("memory", MEMORY_CHANNELS, 8));
+        let m = Model::<Policy>::new(&cfg, 3, &Device::Cpu).unwrap();
+        let x = input(&cfg, 2, 1);
+        let a = m.net.forward(&x).unwrap().logits.to_vec2::<f32>().unwrap();
+        let PolicyInput::Ours { map, mask, memory } = x else { panic!() };
+        let zeros = memory.as_ref().unwrap().zeros_like().unwrap();
+        let other = PolicyInput::Ours { map: map.clone(), mask: mask.clone(), memory: Some(zeros) };
+        assert_ne!(m.net.forward(&other).unwrap().logits.to_vec2::<f32>().unwrap(), a);
+        assert!(m.net.forward(&PolicyInput::Ours { map: map.clone(), mask: mask.clone(), memory: None }).is_err());
+        let wrong = Tensor::zeros((2, 1, 8, 8), DType::F32, &Device::Cpu).unwrap();
+        assert!(m.net.forward(&PolicyInput::Ours { map, mask, memory: Some(wrong) }).is_err());
+        let aop = PolicyConfig { memory: cfg.memory, ..PolicyConfig::tiny(PolicyVariant::Aop) };
+        assert!(Model::<Policy>::new(&aop, 3, &Device::Cpu).is_err());
+        // Configurations without one serialise as before (checkpoints and presets keep their bytes).
+        let plain = serde_json::to_value(PolicyConfig::tiny(PolicyVariant::Ours)).unwrap();
+        assert!(plain.get("memory").is_none());
+        let back: PolicyConfig = serde_json::from_value(serde_json::to_value(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
     }
 
     /// Overfits the A3C value term (one-step episodes, so the returns are the rewards) plus the
@@ -658,8 +730,12 @@ mod tests {
             m.net.forward_seq(&x, t, &PrevInputs { actions: &actions, rewards: &rewards }, &starts, &h0).unwrap();
         assert_eq!((seq.logits.dims(), seq.value.dims()), ([t * b, NUM_ACTIONS].as_slice(), [t * b].as_slice()));
         let rows = |x: &PolicyInput, r: usize| {
-            let PolicyInput::Ours { map, mask } = x else { panic!() };
-            PolicyInput::Ours { map: map.narrow(0, r, b).unwrap(), mask: mask.narrow(0, r, b).unwrap() }
+            let PolicyInput::Ours { map, mask, memory } = x else { panic!() };
+            PolicyInput::Ours {
+                map: map.narrow(0, r, b).unwrap(),
+                mask: mask.narrow(0, r, b).unwrap(),
+                memory: memory.as_ref().map(|m| m.narrow(0, r, b).unwrap()),
+            }
         };
         let mut h = h0.clone();
         for s in 0..t {
@@ -753,9 +829,9 @@ mod tests {
         assert_eq!(checked, 24);
         // The last step's value through the recurrence back to the first step's map: non-zero for
         // environment 0, exactly zero for environment 1 (its episode starts at step 2).
-        let PolicyInput::Ours { map, mask } = &x else { panic!() };
+        let PolicyInput::Ours { map, mask, .. } = &x else { panic!() };
         let map = candle_core::Var::from_tensor(map).unwrap();
-        let xv = PolicyInput::Ours { map: map.as_tensor().clone(), mask: mask.clone() };
+        let xv = PolicyInput::Ours { map: map.as_tensor().clone(), mask: mask.clone(), memory: None };
         let prev = PrevInputs { actions: &actions, rewards: &rewards };
         let (out, _) = m.net.forward_seq(&xv, t, &prev, &starts, &h0).unwrap();
         let last = out.value.narrow(0, (t - 1) * b, b).unwrap().sum_all().unwrap();

@@ -9,7 +9,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::{Agent, EvalError};
-use crate::obs::{PlaneSpec, batch_input, ground_truth};
+use crate::memory::MemoryMaps;
+use crate::obs::{ObsError, PlaneSpec, batch_input, ground_truth};
 use crate::predicted::Predictor;
 use crate::replica::PolicyMemory;
 
@@ -63,8 +64,8 @@ impl Agent for OracleAgent {
     }
 }
 
-/// The A3C policy network on ground-truth planes, or on those `predictor` makes. A policy with
-/// memory keeps it per episode id, from a zero state at each episode's first step (an
+/// The A3C policy network on ground-truth planes, or on those `predictor` makes (and the memory
+/// map accumulated from them, if it has one). A policy with memory keeps it per episode id, from a zero state at each episode's first step (an
 /// environment that has taken no step), with the previous action it chose and the reward the
 /// environment gave for it.
 pub struct NetworkAgent<'a> {
@@ -79,6 +80,7 @@ pub struct NetworkAgent<'a> {
     /// `Some`: actions drawn from the softmax with these streams; `None`: the arg-max.
     pub sampling: Option<Streams>,
     memory: PolicyMemory,
+    maps: Result<Option<MemoryMaps>, ObsError>,
     chosen: Vec<u32>,
 }
 
@@ -91,7 +93,9 @@ impl<'a> NetworkAgent<'a> {
         predictor: Option<&'a Predictor>,
         sampling: Option<Streams>,
     ) -> Self {
-        Self { model, config, planes, predictor, sampling, memory: PolicyMemory::new(config, 0), chosen: Vec::new() }
+        let memory = PolicyMemory::new(config, 0);
+        let maps = MemoryMaps::new(config, planes);
+        Self { model, config, planes, predictor, sampling, memory, maps, chosen: Vec::new() }
     }
 }
 
@@ -106,7 +110,15 @@ impl NetworkAgent<'_> {
 
 impl Agent for NetworkAgent<'_> {
     fn act(&mut self, ids: &[usize], envs: &[&Env]) -> Result<Vec<Action>, EvalError> {
-        let obs = self.observe(envs)?;
+        let mut obs = self.observe(envs)?;
+        if let Some(maps) = self.maps.as_mut().map_err(|e| e.clone())? {
+            for ((&i, env), planes) in ids.iter().zip(envs).zip(&mut obs) {
+                if env.steps() == 0 {
+                    maps.reset(i);
+                }
+                maps.observe(i, 0, env.state(), planes)?;
+            }
+        }
         let slots = ids.iter().max().map_or(0, |m| m + 1);
         self.memory.ensure(slots);
         self.chosen.resize(self.chosen.len().max(slots), 0);

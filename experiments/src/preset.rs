@@ -3,7 +3,7 @@
 //! weights. Run configs ([`crate::config`]) are presets written out as TOML.
 
 use cogmap_learner::LearnerConfig;
-use cogmap_models::nets::{Core, PolicyConfig, PolicyVariant};
+use cogmap_models::nets::{Core, MemoryMap, PolicyConfig, PolicyVariant};
 use cogmap_models::optim::LrSchedule;
 use cogmap_rollout::eval::EvalConfig;
 use cogmap_sim::episode::{EpisodeConfig, Shaping, StartRule, TargetSet};
@@ -118,7 +118,10 @@ impl Preset {
     /// The presets [`Preset::by_name`] knows, each with what it is for (the thesis study's runs,
     /// `thesis[-tiny]-s{1,2}-{gt,predicted}`, are listed by [`crate::thesis::Study::runs`]).
     pub const NAMES: [(&'static str, &'static str); 4] = [
-        ("quick", "ground truth, a small recurrent policy, 8 training houses, new houses at test; about 13 minutes"),
+        (
+            "quick",
+            "ground truth, a small recurrent policy with a memory map, 32 training houses, new houses at test; about 15 minutes",
+        ),
         ("tiny", "the tests' preset: one house, seconds of training"),
         ("thesis", "the thesis's chapter-3 study: settings 1 and 2, ground truth and predicted, four runs"),
         ("thesis-tiny", "the thesis study at test size"),
@@ -145,7 +148,14 @@ impl Preset {
     /// houses, new houses at test; about 13 minutes on 2 cores with the final evaluation. The
     /// choices are measured in docs/experiments/ablations.md.
     pub fn quick() -> Preset {
-        let policy = PolicyConfig { core: Core::Gru { hidden: 64 }, prev_action: true, ..PolicyConfig::small() };
+        // The memory map (12.8 m around the agent) and more training houses both raised success on
+        // the validation houses (docs/experiments/ablations.md).
+        let policy = PolicyConfig {
+            core: Core::Gru { hidden: 64 },
+            prev_action: true,
+            memory: Some(MemoryMap { cells: 16, scale: 4 }),
+            ..PolicyConfig::small()
+        };
         let max_steps = 100;
         Preset {
             name: "quick".into(),
@@ -171,11 +181,11 @@ impl Preset {
                 ..EpisodeConfig::default()
             },
             train_first: 0,
-            train_houses: 8,
+            train_houses: 32,
             envs_per_actor: 16,
             chunk_steps: 20,
             batch_chunks: 16,
-            seconds: 720,
+            seconds: 840,
             max_frames: None,
             actors: 1,
             eval: EvalConfig { episodes_per_house: 20, max_steps, min_distance: 5, seed: 7, ..EvalConfig::default() },

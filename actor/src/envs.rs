@@ -8,6 +8,9 @@
 //! (an env-server is then asked for RGB only), one batched prediction per step and server. A
 //! server that goes away is reconnected with backoff and its environments are created again; the
 //! step then reports [`Stepped::Restarted`] so that the actor drops the chunk in progress.
+//! A policy with a memory map gets its third plane here too: each batch keeps one
+//! [`MemoryMaps`] canvas per environment, started afresh with each episode (and when a server's
+//! environments are created again).
 
 use std::fmt;
 use std::str::FromStr;

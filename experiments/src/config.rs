@@ -300,6 +300,8 @@ mod tests {
         assert!(e.contains("episode.max_steps"), "{e}");
         let e = err(&tiny, &["envs_per_actor=0"]);
         assert!(e.contains("envs_per_actor") && e.contains("at least 1"), "{e}");
+        let e = err(&tiny, &["train_houses=5"]);
+        assert!(e.contains("train_houses") && e.contains("envs_per_actor (4)"), "{e}");
         let e = err(&tiny, &["chunk_steps=1000"]);
         assert!(e.contains("chunk_steps"), "{e}");
         let e = err(&tiny, &["seconds.x=1"]);

@@ -120,7 +120,7 @@ impl Preset {
     pub const NAMES: [(&'static str, &'static str); 4] = [
         (
             "quick",
-            "ground truth, a small recurrent policy with a memory map, 32 training houses, new houses at test; about 15 minutes",
+            "ground truth, a small recurrent policy with a memory map, 16 training houses, new houses at test; about 15 minutes",
         ),
         ("tiny", "the tests' preset: one house, seconds of training"),
         ("thesis", "the thesis's chapter-3 study: settings 1 and 2, ground truth and predicted, four runs"),
@@ -148,8 +148,8 @@ impl Preset {
     /// houses, new houses at test; about 13 minutes on 2 cores with the final evaluation. The
     /// choices are measured in docs/experiments/ablations.md.
     pub fn quick() -> Preset {
-        // The memory map (12.8 m around the agent) and more training houses both raised success on
-        // the validation houses (docs/experiments/ablations.md).
+        // The memory map (12.8 m around the agent) and more training houses (one per environment)
+        // both raised success on the validation houses (docs/experiments/ablations.md).
         let policy = PolicyConfig {
             core: Core::Gru { hidden: 64 },
             prev_action: true,
@@ -181,7 +181,7 @@ impl Preset {
                 ..EpisodeConfig::default()
             },
             train_first: 0,
-            train_houses: 32,
+            train_houses: 16,
             envs_per_actor: 16,
             chunk_steps: 20,
             batch_chunks: 16,
@@ -236,6 +236,16 @@ impl Preset {
             if v == 0 {
                 return bad(key, "must be at least 1");
             }
+        }
+        if self.train_houses > self.envs_per_actor as u64 {
+            return bad(
+                "train_houses",
+                &format!(
+                    "must be at most envs_per_actor ({}): environment i plays house i mod train_houses, so the \
+                     others would never be played",
+                    self.envs_per_actor
+                ),
+            );
         }
         if self.chunk_steps > self.learner.max_chunk_steps {
             return bad(

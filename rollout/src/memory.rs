@@ -177,22 +177,26 @@ impl MemoryMaps {
     }
 }
 
-/// The memory plane of `slot` around `agent`.
+/// The memory plane of `slot` around `agent`: per memory cell, sums over the rows of its block
+/// clipped to the canvas (free space is only ever written where seen, so its sum needs no mask).
 fn read_out(slot: &Slot, agent: State, blocks: &[(i32, i32)], memory: MemoryMap) -> Vec<f32> {
     let n = memory.cells * memory.cells;
     let k = memory.scale as i32;
+    let side = CANVAS as i32;
     let mut out = vec![0f32; MEMORY_CHANNELS * n];
     let area = (k * k) as f32;
+    let sum = |layer: &[u8], r: std::ops::Range<usize>| layer[r].iter().map(|&x| u32::from(x)).sum::<u32>();
     for (c, &(bx, by)) in blocks.iter().enumerate() {
+        let (u, v) = (agent.x + bx - slot.origin.0, agent.y + by - slot.origin.1);
+        let (u0, u1) = (u.clamp(0, side), (u + k).clamp(0, side));
+        let (v0, v1) = (v.clamp(0, side), (v + k).clamp(0, side));
         let (mut free, mut seen, mut visited) = (0u32, 0u32, 0u32);
-        for v in 0..k {
-            for u in 0..k {
-                if let Some(i) = slot.index(agent.x + bx + u, agent.y + by + v) {
-                    free += u32::from(slot.free[i]) * u32::from(slot.seen[i]);
-                    seen += u32::from(slot.seen[i]);
-                    visited += u32::from(slot.visited[i]);
-                }
-            }
+        for row in v0..v1 {
+            let start = (row * side) as usize;
+            let r = start + u0 as usize..start + u1 as usize;
+            free += sum(&slot.free, r.clone());
+            seen += sum(&slot.seen, r.clone());
+            visited += sum(&slot.visited, r);
         }
         out[c] = free as f32 / (255.0 * area);
         out[n + c] = seen as f32 / area;
